@@ -1,0 +1,72 @@
+"""Numerical helpers shared by the algebra: shape checks, dtype-aware thresholds, safe functions.
+
+Every branch in dqjax is an element-wise ``jnp.where`` ("double where": the unused branch is fed a
+harmless value so that neither the value nor its gradient can become NaN); there are no Python
+branches on array values and no global masks.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+
+def check_last_dim(x, size: int, name: str) -> Array:
+    """Return ``x`` as an array after checking that its trailing axis has ``size`` entries.
+
+    Raises:
+        ValueError: naming the argument and the expected shape ``(..., size)``.
+    """
+    x = jnp.asarray(x)
+    if x.ndim == 0 or x.shape[-1] != size:
+        raise ValueError(f"{name} must have shape (..., {size}), got shape {tuple(x.shape)}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def as_float(x, name: str) -> Array:
+    """Return ``x`` as a floating array (any shape); integers are promoted to the default float."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def small_threshold(dtype) -> float:
+    """Threshold on a squared angle below which a 3-term Taylor series replaces a closed form.
+
+    The truncation error of a series kept to x⁴ is O(x⁶); with x² < eps^(1/3) that is below the
+    dtype's rounding error, while the closed form above it loses at most a few ulps.
+    float32: ~4.9e-3 (x < 0.07), float64: ~6.1e-6 (x < 2.5e-3).
+    """
+    return float(np.finfo(np.dtype(dtype)).eps ** (1.0 / 3.0))
+
+
+def tiny(dtype) -> float:
+    """A squared norm below which a vector is treated as exactly zero (e.g. no rotation at all)."""
+    return float(np.finfo(np.dtype(dtype)).eps ** 2)
+
+
+def safe_sqrt(sq: Array) -> Array:
+    """``sqrt`` of a non-negative array with a finite (zero) gradient where ``sq`` is ~0."""
+    is_zero = sq <= tiny(sq.dtype)
+    return jnp.where(is_zero, 0.0, jnp.sqrt(jnp.where(is_zero, 1.0, sq)))
+
+
+def safe_norm(x: Array, axis: int = -1, keepdims: bool = False) -> Array:
+    """Euclidean norm with a finite (zero) gradient at ``x = 0``."""
+    return safe_sqrt(jnp.sum(x * x, axis=axis, keepdims=keepdims))
+
+
+def cross(a: Array, b: Array) -> Array:
+    """Cross product over the last axis (3), broadcasting; cheaper under XLA than ``jnp.cross``."""
+    a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
+    b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1], axis=-1)
+
+
+def dot(a: Array, b: Array, keepdims: bool = False) -> Array:
+    """Inner product over the last axis, broadcasting."""
+    return jnp.sum(a * b, axis=-1, keepdims=keepdims)

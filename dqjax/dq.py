@@ -1,0 +1,409 @@
+"""Unit dual quaternions: poses, screws, exponential and logarithm, ScLERP, pose error.
+
+A dual quaternion ``q̂ = r + ε s`` is an array of shape ``(..., 8)`` ordered
+``(r_w, r_x, r_y, r_z, s_w, s_x, s_y, s_z)``. A pose with position ``t`` and rotation ``r`` (both
+in the base frame) is ``q̂ = r + ε ½ t ∘ r`` (translation after rotation), so ``t = 2 s ∘ r*``.
+``q̂`` and ``−q̂`` are the same pose. A twist is the spatial (base-frame) twist ``ξ = (ω, v_O)``,
+``v_O`` the velocity of the body point at the base origin, with ``q̂̇ = ½ ξ ∘ q̂``; 6-vectors are
+ordered rotation first. See ``docs/conventions.md``.
+
+Every function broadcasts over leading axes and works under ``jit``, ``vmap`` and ``grad`` in
+float32 and float64, with finite gradients at zero rotation, pure translation, zero motion and
+θ = π (Taylor branches with the double-where trick, thresholds chosen by dtype).
+
+Equation numbers refer to the paper (Abaunza et al., Control Eng. Practice 128, 2022) as
+corrected by the project's math reference.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.experimental import checkify
+from jaxtyping import ArrayLike, Bool, Float
+
+from dqjax import dual, quat
+from dqjax._numerics import as_float, check_last_dim, cross, dot, safe_norm, safe_sqrt, tiny
+
+__all__ = [
+    "identity",
+    "multiply",
+    "conjugate",
+    "inverse",
+    "norm",
+    "normalize",
+    "is_unit",
+    "check_unit",
+    "from_translation_rotation",
+    "translation",
+    "rotation",
+    "from_matrix",
+    "to_matrix",
+    "apply",
+    "from_twist",
+    "to_twist",
+    "spatial_twist",
+    "integrate",
+    "log",
+    "exp",
+    "ScrewParameters",
+    "screw_parameters",
+    "from_screw_parameters",
+    "power",
+    "sclerp",
+    "error",
+    "shortest",
+]
+
+
+def identity(batch_shape: tuple[int, ...] = (), dtype=None) -> Float[Array, "*b 8"]:
+    """The identity pose ``1 + ε0`` with the given batch shape."""
+    q = jnp.zeros((*batch_shape, 8), dtype=dtype)
+    return q.at[..., 0].set(1.0)
+
+
+def _parts(q: Array) -> tuple[Array, Array]:
+    return q[..., :4], q[..., 4:]
+
+
+def _mul(p: Array, q: Array) -> Array:
+    pr, ps = _parts(p)
+    qr, qs = _parts(q)
+    return jnp.concatenate([quat._mul(pr, qr), quat._mul(pr, qs) + quat._mul(ps, qr)], axis=-1)
+
+
+def multiply(p: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """Dual-quaternion product ``p̂ ∘ q̂ = p_r q_r + ε(p_r q_s + p_s q_r)`` (eqs. 3, 5).
+
+    For poses, ``multiply(T_a_b, T_b_c) = T_a_c``.
+    """
+    return _mul(check_last_dim(p, 8, "p"), check_last_dim(q, 8, "q"))
+
+
+def _conj(q: Array) -> Array:
+    return q * jnp.asarray([1.0, -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def conjugate(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """Conjugate ``q̂* = r* + ε s*`` (quaternion conjugate of both parts).
+
+    For a unit dual quaternion this is the inverse: the pose of the base in the frame.
+    """
+    return _conj(check_last_dim(q, 8, "q"))
+
+
+def inverse(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """Multiplicative inverse of any dual quaternion with ``r ≠ 0``:
+    ``(r + εs)⁻¹ = r⁻¹ − ε r⁻¹ s r⁻¹`` with ``r⁻¹ = r*/‖r‖²``; equals ``conjugate`` for unit ones."""
+    q = check_last_dim(q, 8, "q")
+    r, s = _parts(q)
+    r_inv = quat._conj(r) / dot(r, r, keepdims=True)
+    return jnp.concatenate([r_inv, -quat._mul(quat._mul(r_inv, s), r_inv)], axis=-1)
+
+
+def norm(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 2"]:
+    """Dual norm ``‖q̂‖ = ‖r‖ + ε ⟨r, s⟩/‖r‖`` (eq. 8) as a dual number ``(..., 2)``.
+
+    A unit dual quaternion has norm ``1 + ε0``.
+    """
+    return dual.vector_norm(check_last_dim(q, 8, "q"))
+
+
+def normalize(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """The nearest unit dual quaternion in the sense of eq. 9: ``q̂/‖q̂‖``.
+
+    The real part is scaled to unit length and the dual part's component along it removed.
+    """
+    return dual.normalize(check_last_dim(q, 8, "q"))
+
+
+def _default_atol(dtype) -> float:
+    # eps^(2/3): 2.4e-5 in float32, 3.7e-11 in float64. Loose enough for values produced by
+    # chains of products, tight enough that a typed-in, unnormalized quaternion fails.
+    return float(np.finfo(np.dtype(dtype)).eps ** (2.0 / 3.0))
+
+
+def is_unit(q: Float[ArrayLike, "*b 8"], atol: float | None = None) -> Bool[Array, "*b"]:
+    """Whether each ``q̂`` is a finite unit dual quaternion: ``|‖r‖² − 1| ≤ atol``, ``|⟨r,s⟩| ≤ atol``.
+
+    ``atol`` defaults to ``eps^(2/3)`` of the dtype (2.4e-5 in float32, 3.7e-11 in float64).
+    """
+    q = check_last_dim(q, 8, "q")
+    atol = _default_atol(q.dtype) if atol is None else atol
+    r, s = _parts(q)
+    finite = jnp.all(jnp.isfinite(q), axis=-1)
+    return finite & (jnp.abs(dot(r, r) - 1.0) <= atol) & (jnp.abs(dot(r, s)) <= atol)
+
+
+def check_unit(q: Float[ArrayLike, "*b 8"], name: str = "q", atol: float | None = None) -> Array:
+    """Return ``q`` after checking that every element is a finite unit dual quaternion.
+
+    Outside ``jit`` a failure raises ``ValueError`` naming ``name``, the number of bad elements and
+    the first one. Inside a traced function it adds a ``checkify`` check: wrap the function with
+    ``jax.experimental.checkify.checkify`` to get the error as a value (``err.throw()`` raises it);
+    under a plain ``jit`` without ``checkify`` JAX rejects the traced check.
+    """
+    q = check_last_dim(q, 8, name)
+    ok = is_unit(q, atol)
+    try:
+        all_ok = bool(jnp.all(ok))
+    except Exception:  # a tracer: defer the check to checkify
+        checkify.check(jnp.all(ok), f"{name} must contain unit dual quaternions (‖r‖=1, ⟨r,s⟩=0)")
+        return q
+    if not all_ok:
+        bad = np.argwhere(~np.asarray(ok))
+        first = tuple(int(i) for i in bad[0])
+        r, s = np.asarray(q[first][:4]), np.asarray(q[first][4:])
+        raise ValueError(
+            f"{name} must contain finite unit dual quaternions (|r|=1, <r,s>=0): "
+            f"{len(bad)} of {ok.size} are not; the first, at index {first}, has "
+            f"|r|^2={float(r @ r):.6g}, <r,s>={float(r @ s):.3g}. Use dqjax.dq.normalize."
+        )
+    return q
+
+
+def shortest(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """Return ``q̂`` or ``−q̂``, whichever has ``r_w ≥ 0`` (same pose; screw angle θ ≤ π)."""
+    q = check_last_dim(q, 8, "q")
+    return jnp.where(q[..., :1] < 0, -q, q)
+
+
+def from_translation_rotation(
+    t: Float[ArrayLike, "*b 3"], r: Float[ArrayLike, "*b 4"]
+) -> Float[Array, "*b 8"]:
+    """Pose from position ``t`` and unit rotation quaternion ``r``: ``q̂ = r + ε ½ t ∘ r``."""
+    t = check_last_dim(t, 3, "t")
+    r = check_last_dim(r, 4, "r")
+    batch = jnp.broadcast_shapes(t.shape[:-1], r.shape[:-1])
+    t, r = jnp.broadcast_to(t, (*batch, 3)), jnp.broadcast_to(r, (*batch, 4))
+    t_quat = jnp.concatenate([jnp.zeros_like(t[..., :1]), t], axis=-1)
+    return jnp.concatenate([r, 0.5 * quat._mul(t_quat, r)], axis=-1)
+
+
+def _translation(q: Array) -> Array:
+    r, s = _parts(q)
+    return 2.0 * quat._mul(s, quat._conj(r))[..., 1:]
+
+
+def translation(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 3"]:
+    """Position ``t = 2 s ∘ r*`` (vector part) of a unit dual quaternion (eq. 15, corrected)."""
+    return _translation(check_last_dim(q, 8, "q"))
+
+
+def rotation(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 4"]:
+    """Rotation quaternion ``r`` (the real part) of a unit dual quaternion."""
+    return check_last_dim(q, 8, "q")[..., :4]
+
+
+def to_matrix(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 4 4"]:
+    """4×4 homogeneous matrix ``[[R, t], [0, 1]]`` of a unit dual quaternion."""
+    q = check_last_dim(q, 8, "q")
+    R = quat.to_matrix(q[..., :4])
+    t = _translation(q)
+    top = jnp.concatenate([R, t[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(
+        jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=q.dtype), (*q.shape[:-1], 1, 4)
+    )
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def from_matrix(T: Float[ArrayLike, "*b 4 4"]) -> Float[Array, "*b 8"]:
+    """Unit dual quaternion (``r_w ≥ 0``) of a 4×4 homogeneous matrix (rotation must be proper)."""
+    T = as_float(T, "T")
+    if T.ndim < 2 or T.shape[-2:] != (4, 4):
+        raise ValueError(f"T must have shape (..., 4, 4), got shape {tuple(T.shape)}")
+    return from_translation_rotation(T[..., :3, 3], quat.from_matrix(T[..., :3, :3]))
+
+
+def apply(q: Float[ArrayLike, "*b 8"], p: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
+    """Apply poses to points: ``R p + t`` (points given in the frame, returned in the base)."""
+    q = check_last_dim(q, 8, "q")
+    p = check_last_dim(p, 3, "p")
+    return quat._rotate(q[..., :4], p) + _translation(q)
+
+
+def from_twist(xi: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 8"]:
+    """Pure dual quaternion ``(0, ω) + ε(0, v)`` of a twist ``ξ = (ω, v)``."""
+    xi = check_last_dim(xi, 6, "xi")
+    z = jnp.zeros_like(xi[..., :1])
+    return jnp.concatenate([z, xi[..., :3], z, xi[..., 3:]], axis=-1)
+
+
+def to_twist(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
+    """Twist ``(ω, v)`` of a pure dual quaternion (its scalar parts are dropped)."""
+    q = check_last_dim(q, 8, "q")
+    return jnp.concatenate([q[..., 1:4], q[..., 5:8]], axis=-1)
+
+
+def spatial_twist(
+    q: Float[ArrayLike, "*b 8"], q_dot: Float[ArrayLike, "*b 8"]
+) -> Float[Array, "*b 6"]:
+    """Spatial twist ``ξ = (ω, v_O)`` of a moving pose, from ``q̂̇ = ½ ξ ∘ q̂``: ``ξ = 2 q̂̇ ∘ q̂*``."""
+    q = check_last_dim(q, 8, "q")
+    q_dot = check_last_dim(q_dot, 8, "q_dot")
+    return to_twist(2.0 * _mul(q_dot, _conj(q)))
+
+
+def integrate(
+    q: Float[ArrayLike, "*b 8"], xi: Float[ArrayLike, "*b 6"], dt: Float[ArrayLike, "*b"]
+) -> Float[Array, "*b 8"]:
+    """Pose after moving with the constant spatial twist ``ξ`` for ``dt``: ``exp(dt ξ) ∘ q̂``."""
+    q = check_last_dim(q, 8, "q")
+    xi = check_last_dim(xi, 6, "xi")
+    return _mul(_exp(jnp.asarray(dt, dtype=xi.dtype)[..., None] * xi), q)
+
+
+def _log(q: Array) -> Array:
+    q = jnp.where(q[..., :1] < 0, -q, q)
+    r = q[..., :4]
+    t = _translation(q)
+    c1, k, g, _ = quat._log_coefficients(r)
+    omega = c1[..., None] * r[..., 1:]
+    # v = dℓ + θm written without ℓ or m (smooth at θ = 0; math.md §3):
+    # v = (θ/2)cot(θ/2) t + (1 − (θ/2)cot(θ/2))/θ² (t·ω) ω − ½ ω × t.
+    v = k[..., None] * t + (g * dot(t, omega))[..., None] * omega - 0.5 * cross(omega, t)
+    return jnp.concatenate([omega, v], axis=-1)
+
+
+def log(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
+    """Screw logarithm ``2 ln q̂ = θℓ + ε(dℓ + θm)`` (eqs. 16–17) as the 6-vector ``(θℓ, dℓ + θm)``.
+
+    Shortest path (θ ∈ [0, π]; ``q̂`` and ``−q̂`` give the same result). Equals the se(3) matrix
+    logarithm of the pose: ``ω`` and the velocity ``v`` of the point at the origin that reach it in
+    unit time. Pure translation gives ``(0, t)``; zero motion gives 0. Input must be unit.
+    """
+    return _log(check_last_dim(q, 8, "q"))
+
+
+def _exp(xi: Array) -> Array:
+    omega, v = xi[..., :3], xi[..., 3:]
+    c, a, b = quat._exp_coefficients(dot(omega, omega))
+    wv = dot(omega, v)
+    # r = cos(θ/2) + ℓ sin(θ/2); s = −(d/2)sin(θ/2) + ℓ(d/2)cos(θ/2) + m sin(θ/2) (eq. 11),
+    # in terms of ω = θℓ, v = dℓ + θm: a = sin(θ/2)/θ, b = (½cos(θ/2) − a)/θ².
+    r = jnp.concatenate([c[..., None], a[..., None] * omega], axis=-1)
+    s_w = -0.5 * a * wv
+    s_v = a[..., None] * v + (b * wv)[..., None] * omega
+    return jnp.concatenate([r, s_w[..., None], s_v], axis=-1)
+
+
+def exp(xi: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 8"]:
+    """Inverse of ``log``: the unit dual quaternion ``exp(½(θℓ + ε(dℓ + θm)))`` (eqs. 11–12).
+
+    ``xi = (θℓ, dℓ + θm)``; equivalently the pose reached from the identity by moving with the
+    constant spatial twist ``xi`` for unit time.
+    """
+    return _exp(check_last_dim(xi, 6, "xi"))
+
+
+class ScrewParameters(NamedTuple):
+    """Screw parameters of a displacement (Chasles): rotate by ``theta`` about and translate by
+    ``d`` along the line with Plücker coordinates ``(l, m)``.
+
+    Attributes:
+        theta: ``(...)`` angle in ``[0, π]``.
+        d: ``(...)`` translation along the axis (any sign).
+        l: ``(..., 3)`` unit axis direction ℓ.
+        m: ``(..., 3)`` moment ``m = c × ℓ`` for any point ``c`` on the axis.
+    """
+
+    theta: Array
+    d: Array
+    l: Array
+    m: Array
+
+
+def screw_parameters(q: Float[ArrayLike, "*b 8"]) -> ScrewParameters:
+    """Screw parameters ``(θ, d, ℓ, m)`` of a unit dual quaternion, shortest path (eqs. 13–15).
+
+    Rotations (``θ > 0``): ``θ = 2 atan2(‖r_v‖, r_w)``, ``ℓ = r_v/‖r_v‖``, ``d = t·ℓ`` and
+    ``m = ½ cot(θ/2) (t − dℓ) − ½ ℓ × t`` (the corrected eq. 15 with ``t = 2 s ∘ r*``).
+    Pure translation (``r_v = 0`` to the dtype's precision): ``d = ‖t‖``, ``ℓ = t/‖t‖``, ``m = 0``.
+    Zero motion: ``θ = d = 0``, ``m = 0`` and ``ℓ = (0, 0, 1)`` by convention.
+
+    The moment grows like ``1/θ`` as a rotation vanishes about an offset axis (the axis moves to
+    infinity); quantities that stay smooth there, such as ``θ m``, are better taken from ``log``.
+    """
+    q = check_last_dim(q, 8, "q")
+    q = jnp.where(q[..., :1] < 0, -q, q)
+    r = q[..., :4]
+    w, rv = r[..., 0], r[..., 1:]
+    t = _translation(q)
+    n2 = dot(rv, rv)
+    rotating = n2 > tiny(q.dtype)
+    n = jnp.sqrt(jnp.where(rotating, n2, 1.0))
+    theta = 2.0 * jnp.arctan2(jnp.where(rotating, n, 0.0), w)
+    # Rotation branch.
+    l_rot = rv / n[..., None]
+    d_rot = dot(t, l_rot)
+    t_perp = t - d_rot[..., None] * l_rot
+    cot_half = w / n
+    m_rot = 0.5 * cot_half[..., None] * t_perp - 0.5 * cross(l_rot, t)
+    # Pure-translation branch (and zero motion).
+    t2 = dot(t, t)
+    moving = t2 > tiny(q.dtype)
+    d_tr = safe_sqrt(t2)
+    e_z = jnp.asarray([0.0, 0.0, 1.0], dtype=q.dtype)
+    l_tr = jnp.where(moving[..., None], t / jnp.where(moving, d_tr, 1.0)[..., None], e_z)
+    rot3 = rotating[..., None]
+    return ScrewParameters(
+        theta=theta,
+        d=jnp.where(rotating, d_rot, d_tr),
+        l=jnp.where(rot3, l_rot, l_tr),
+        m=jnp.where(rot3, m_rot, jnp.zeros_like(m_rot)),
+    )
+
+
+def from_screw_parameters(
+    theta: Float[ArrayLike, "*b"],
+    d: Float[ArrayLike, "*b"],
+    l: Float[ArrayLike, "*b 3"],
+    m: Float[ArrayLike, "*b 3"],
+) -> Float[Array, "*b 8"]:
+    """Unit dual quaternion of a screw motion (eq. 11): ``cos(θ̂/2) + ℓ̂ sin(θ̂/2)``, i.e.
+    ``r = (cos(θ/2), ℓ sin(θ/2))``, ``s = (−(d/2) sin(θ/2), (d/2) cos(θ/2) ℓ + sin(θ/2) m)``.
+
+    ``l`` must be a unit vector and ``m ⊥ l`` for the result to be unit.
+    """
+    l = check_last_dim(l, 3, "l")
+    m = check_last_dim(m, 3, "m")
+    dtype = jnp.result_type(l, m, as_float(theta, "theta"), as_float(d, "d"))
+    half = 0.5 * jnp.asarray(theta, dtype=dtype)
+    d = jnp.asarray(d, dtype=dtype)
+    c, s = jnp.cos(half)[..., None], jnp.sin(half)[..., None]
+    hd = 0.5 * d[..., None]
+    r = jnp.concatenate([c, s * l], axis=-1)
+    sd = jnp.concatenate([-hd * s, hd * c * l + s * m], axis=-1)
+    r, sd = jnp.broadcast_arrays(r, sd)
+    return jnp.concatenate([r, sd], axis=-1)
+
+
+def power(q: Float[ArrayLike, "*b 8"], tau: Float[ArrayLike, "*b"]) -> Float[Array, "*b 8"]:
+    """``q̂^τ = exp(τ ln q̂)``: the screw motion scaled to a fraction τ (shortest path)."""
+    q = check_last_dim(q, 8, "q")
+    tau = jnp.asarray(tau, dtype=q.dtype)
+    return _exp(tau[..., None] * _log(q))
+
+
+def sclerp(
+    q0: Float[ArrayLike, "*b 8"], q1: Float[ArrayLike, "*b 8"], tau: Float[ArrayLike, "*b"]
+) -> Float[Array, "*b 8"]:
+    """Screw linear interpolation ``q̂(τ) = (q̂₁ ∘ q̂₀*)^τ ∘ q̂₀``: q̂₀ at τ = 0, ±q̂₁ at τ = 1, and
+    a constant spatial twist (a single screw motion) in between."""
+    q0 = check_last_dim(q0, 8, "q0")
+    q1 = check_last_dim(q1, 8, "q1")
+    return _mul(power(_mul(q1, _conj(q0)), tau), q0)
+
+
+def error(q_desired: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
+    """Pose error ``q̂_e = q̂_d ∘ q̂*`` (eq. 20), flipped to the shortest path (``r_w ≥ 0``).
+
+    It is the base-frame displacement that takes the current pose to the desired one.
+    """
+    q_desired = check_last_dim(q_desired, 8, "q_desired")
+    q = check_last_dim(q, 8, "q")
+    e = _mul(q_desired, _conj(q))
+    return jnp.where(e[..., :1] < 0, -e, e)
