@@ -1,0 +1,23 @@
+"""Test configuration: float64 is enabled so that both dtypes can be tested in one run.
+
+Every test creates its arrays with an explicit dtype (float32 or float64); none relies on the
+default dtype.
+"""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+DTYPES = ["float32", "float64"]
+# Tolerances for comparisons against float64 references, by dtype.
+TOL = {"float32": 1e-5, "float64": 1e-12}
+
+
+@pytest.fixture(params=DTYPES)
+def dtype(request):
+    return request.param
