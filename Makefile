@@ -1,4 +1,4 @@
-# Everything a fresh machine needs: Python 3.10+ with pip and venv.
+# Everything a fresh machine needs: Python 3.11+ with pip and venv.
 #   make demo   set up .venv and run the main job
 #   make test   set up .venv and run lint + the whole test suite
 PYTHON ?= python3
