@@ -1,0 +1,335 @@
+"""The ``dqjax`` command line: ``dqjax sweep`` and ``dqjax figures`` (docs/cli.md).
+
+    dqjax sweep --trials 2000 --controllers all --gain k_r=0.5,1,2 --out runs/sweep
+    dqjax sweep --config sweep.toml --resume
+    dqjax figures --quick --out runs/figures
+
+Bad arguments end with one line on stderr (``dqjax: error: ...``) and exit status 2; an
+interrupted sweep keeps its finished chunks and exits with status 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from dqjax import config as _config
+from dqjax.config import ConfigError
+
+__all__ = ["main", "build_parser", "EXPERIMENTS", "run_experiments"]
+
+# The paper experiments run by `dqjax figures`, in order (modules of the experiments/ folder).
+EXPERIMENTS = (
+    "twist_validation",
+    "pose_to_pose",
+    "curved_motion",
+    "helical",
+    "statistical_sweep",
+)
+
+
+class _OneLineError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump) so every bad argument reads the same."""
+
+    def error(self, message: str):  # noqa: D401
+        raise _OneLineError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
+def _gain_arg(text: str) -> tuple[str, list[str]]:
+    name, sep, values = text.partition("=")
+    if not sep or not name.strip() or not values.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME=V1,V2,..., got {text!r}")
+    return name.strip(), [v for v in values.split(",") if v.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="dqjax",
+        description="Dual-quaternion screw controllers on the Franka Panda: sweeps and figures.",
+    )
+    from dqjax import __version__
+
+    parser.add_argument("--version", action="version", version=f"dqjax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="{sweep,figures}", parser_class=_Parser)
+
+    d = _config.SweepConfig()
+    sw = sub.add_parser(
+        "sweep",
+        help="random pose-to-pose trials × controllers × gains, chunked and resumable",
+        description=(
+            "Run random pose-to-pose trials with every chosen controller and gain setting; write "
+            "results.parquet, summary.csv, figures/*.png and config.json to --out. Settings come "
+            "from the defaults, then --config, then the options given here."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    a = sw.add_argument
+    a("--config", metavar="FILE", help="TOML or JSON file with sweep settings (docs/cli.md)")
+    a(
+        "--controllers",
+        metavar="LIST",
+        help=f"comma-separated controller names or 'all' (default: {','.join(d.controllers)})",
+    )
+    a(
+        "--gain",
+        action="append",
+        type=_gain_arg,
+        metavar="NAME=V1,V2",
+        help="gain grid entry, repeatable; names: k_r, k_t, k, theta_mu, d_mu "
+        f"(default: {_config.setting_label({k: v[0] for k, v in d.gains.items()})})",
+    )
+    a(
+        "--bounds",
+        metavar="THETA_MU[,D_MU]",
+        help="bounds of the bounded laws [rad/s, m/s]; one value sets both",
+    )
+    a("--plant", choices=_config.PLANTS, help=f"plant (default {d.plant})")
+    a("--tau", type=float, metavar="S", help=f"time constant of the lag plant [s] ({d.tau})")
+    a("--trials", type=int, metavar="N", help=f"number of random trials ({d.trials})")
+    a("--goal", choices=_config.GOALS, help=f"goal sampler ({d.goal})")
+    a("--angle-range", metavar="MIN,MAX", help=f"screw angle range [rad] ({d.angle_range})")
+    a(
+        "--translation-range",
+        metavar="MIN,MAX",
+        help=f"screw translation range [m] ({d.translation_range})",
+    )
+    a(
+        "--axis-offset",
+        type=float,
+        metavar="M",
+        help=f"max screw-axis distance [m] ({d.axis_offset})",
+    )
+    a("--duration", type=float, metavar="S", help=f"simulated time per trial [s] ({d.duration})")
+    a("--dt", type=float, metavar="S", help=f"time step [s] ({d.dt:.6g})")
+    a("--pos-tol", type=float, metavar="M", help=f"convergence tolerance [m] ({d.pos_tol})")
+    a("--rot-tol", type=float, metavar="RAD", help=f"convergence tolerance [rad] ({d.rot_tol})")
+    a("--seed", type=int, help=f"PRNG seed ({d.seed})")
+    a("--dtype", choices=_config.DTYPES, help=f"floating point type ({d.dtype})")
+    a("--device", choices=_config.DEVICES, help=f"JAX platform ({d.device})")
+    a("--chunk-size", type=int, metavar="N", help=f"trials per chunk file ({d.chunk_size})")
+    a("--out", metavar="DIR", help=f"output folder ({d.out})")
+    a("--resume", action="store_true", help="continue the sweep in --out (same config)")
+    a("--overwrite", action="store_true", help="replace a sweep already in --out")
+    a("--no-progress", action="store_true", help="no progress bar")
+    a("--no-figures", action="store_true", help="skip the PNG figures")
+    a("--stop-after-chunks", type=int, metavar="N", help=argparse.SUPPRESS)
+
+    fg = sub.add_parser(
+        "figures",
+        help="run the paper's experiments (section 4) and write their figures",
+        description=(
+            "Run the experiments of experiments/ (one per result of the paper's section 4); "
+            "each writes PNG figures and CSV/JSON numbers into OUT/<experiment>."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    fg.add_argument("--out", default="runs/figures", metavar="DIR", help="output folder")
+    fg.add_argument("--quick", action="store_true", help="tiny sizes (seconds, for smoke tests)")
+    fg.add_argument(
+        "--only", metavar="LIST", help=f"comma-separated subset of: {', '.join(EXPERIMENTS)}"
+    )
+    fg.add_argument("--device", choices=_config.DEVICES, default="auto", help="JAX platform")
+    fg.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _select_device(device: str) -> None:
+    """Make ``device`` JAX's default platform (before any computation if possible)."""
+    if device == "auto":
+        return
+    platform = "cuda" if device == "gpu" else "cpu"
+    if "jax" not in sys.modules:
+        os.environ["JAX_PLATFORMS"] = platform if device == "cpu" else "cuda,cpu"
+    import jax
+
+    try:
+        devices = jax.devices("gpu" if device == "gpu" else "cpu")
+    except RuntimeError:
+        devices = []
+    if not devices:
+        raise ConfigError(f"device {device!r}: JAX finds no {device.upper()} on this machine")
+    jax.config.update("jax_default_device", devices[0])
+
+
+def _sweep_config(args) -> _config.SweepConfig:
+    values: dict = {}
+    if args.config:
+        values.update(_config.load_config_file(args.config))
+    cli: dict = {
+        "controllers": args.controllers,
+        "plant": args.plant,
+        "tau": args.tau,
+        "trials": args.trials,
+        "goal": args.goal,
+        "angle_range": args.angle_range,
+        "translation_range": args.translation_range,
+        "axis_offset": args.axis_offset,
+        "duration": args.duration,
+        "dt": args.dt,
+        "pos_tol": args.pos_tol,
+        "rot_tol": args.rot_tol,
+        "seed": args.seed,
+        "dtype": args.dtype,
+        "device": args.device,
+        "chunk_size": args.chunk_size,
+        "out": args.out,
+    }
+    gains = dict(values.get("gains") or {})
+    for name, vals in args.gain or []:
+        gains[name] = vals
+    if args.bounds:
+        parts = [p for p in args.bounds.split(",") if p.strip()]
+        if len(parts) not in (1, 2):
+            raise ConfigError(f"--bounds: expected THETA_MU[,D_MU], got {args.bounds!r}")
+        gains["theta_mu"] = [parts[0]]
+        gains["d_mu"] = [parts[-1]]
+    if gains:
+        values["gains"] = gains
+    values.update({k: v for k, v in cli.items() if v is not None})
+    return _config.from_mapping(values)
+
+
+def _cmd_sweep(args) -> int:
+    from dqjax import sweep
+
+    cfg = _sweep_config(args)
+    if args.stop_after_chunks is not None and args.stop_after_chunks < 0:
+        raise ConfigError("--stop-after-chunks: expected a non-negative number")
+    _select_device(cfg.device)
+    if cfg.dtype == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    n_settings = len(sweep.controller_settings(cfg))
+    print(
+        f"dqjax sweep: {cfg.trials} trials × {n_settings} controller settings, "
+        f"{cfg.steps} steps of {cfg.dt:.4g} s, plant {cfg.plant}, {cfg.n_chunks} chunk(s) "
+        f"-> {cfg.out}",
+        file=sys.stderr,
+    )
+    t0 = time.perf_counter()
+    result = sweep.run_sweep(
+        cfg,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        figures=not args.no_figures,
+        stop_after=args.stop_after_chunks,
+    )
+    if not result.complete:
+        return 3
+    print(sweep.format_summary(result.summary))
+    print(
+        f"\n{len(result.table)} rows in {time.perf_counter() - t0:.1f} s; wrote "
+        f"{result.out / sweep.RESULTS_FILE}, {sweep.SUMMARY_FILE}, {sweep.CONFIG_FILE} and "
+        f"{sum(1 for f in result.files if f.suffix == '.png')} figures in {result.out}"
+    )
+    return 0
+
+
+def _experiments_dir() -> Path:
+    return Path(__file__).resolve().parents[1] / "experiments"
+
+
+def run_experiments(
+    names: Sequence[str], out: str | Path, *, quick: bool = False, progress: bool = True
+) -> dict[str, object]:
+    """Run the experiment modules ``names`` into ``out/<name>``; returns their results by name."""
+    from tqdm.auto import tqdm
+
+    root = _experiments_dir()
+    if not (root / "__init__.py").is_file():
+        raise ConfigError(
+            f"the experiments/ folder is not next to the dqjax package ({root}); run "
+            "`dqjax figures` from a source checkout"
+        )
+    if str(root.parent) not in sys.path:
+        sys.path.insert(0, str(root.parent))
+    results = {}
+    bar = tqdm(names, desc="figures", unit="experiment", disable=not progress, file=sys.stderr)
+    for name in bar:
+        bar.set_postfix_str(name)
+        module = importlib.import_module(f"experiments.{name}")
+        argv = ["--out", str(Path(out) / name)] + (["--quick"] if quick else [])
+        if not progress:
+            argv.append("--no-progress")
+        results[name] = module.main(argv)
+    return results
+
+
+def _cmd_figures(args) -> int:
+    names = list(EXPERIMENTS)
+    if args.only:
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in names if n not in EXPERIMENTS]
+        if unknown:
+            raise ConfigError(
+                f"unknown experiment(s) {', '.join(unknown)}; valid: {', '.join(EXPERIMENTS)}"
+            )
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"output folder {str(out)!r} is not writable: {exc.strerror}") from None
+    _select_device(args.device)
+    t0 = time.perf_counter()
+    run_experiments(names, out, quick=args.quick, progress=not args.no_progress)
+    pngs = sorted(out.rglob("*.png"))
+    print(f"dqjax figures: {len(names)} experiment(s) in {time.perf_counter() - t0:.1f} s")
+    for p in pngs:
+        print(f"  {p}")
+    summary = out / "statistical_sweep" / "summary_table.txt"
+    if summary.is_file():
+        print(summary.read_text())
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``dqjax`` console script; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        if args.command == "sweep":
+            return _cmd_sweep(args)
+        return _cmd_figures(args)
+    except _OneLineError as exc:
+        if os.environ.get("DQJAX_DEBUG"):
+            raise
+        print(f"dqjax: error: {exc}", file=sys.stderr)
+        return 2
+    except (ConfigError, ValueError, TypeError) as exc:
+        if os.environ.get("DQJAX_DEBUG"):  # show the traceback when debugging
+            raise
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"dqjax: error: {msg}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(
+            f"dqjax: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(), file=sys.stderr
+        )
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "dqjax: interrupted; finished chunks are saved, continue with --resume",
+            file=sys.stderr,
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

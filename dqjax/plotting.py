@@ -1,0 +1,301 @@
+"""Figures of dqjax: sweep distributions and the paper's trajectory plots (matplotlib, Agg).
+
+Every function takes numpy-convertible arrays and an output path or an ``Axes``; none needs JAX.
+Conventions: positions in metres (axes labelled), time in seconds, angles in radians; a reference
+path is drawn dashed in the colour of the path it belongs to.
+
+Sweep figures (:func:`sweep_figures`) read the results table of ``dqjax.sweep`` (columns
+``controller``, ``setting``, ``converged``, ``diverged``, ``t_converge``, ``rms_dev_screw``,
+``rms_dev_line``, ``joint_travel``) and its summary (``success_rate``, ``success_lo``,
+``success_hi``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+__all__ = [
+    "CONTROLLER_COLORS",
+    "controller_color",
+    "savefig",
+    "ecdf",
+    "sweep_figures",
+    "plot_error_norms",
+    "plot_paths_3d",
+    "plot_joint_motion",
+    "set_equal_3d",
+]
+
+CONTROLLER_COLORS = {
+    "proportional": "tab:blue",
+    "bounded": "tab:green",
+    "bounded_ratio": "tab:olive",
+    "sjoberg": "tab:purple",
+    "cosine": "tab:orange",
+    "decoupled": "tab:red",
+}
+_LINESTYLES = ["-", "--", ":", "-."]
+DPI = 110
+
+
+def controller_color(name: str, index: int = 0) -> str:
+    """The colour of a controller in every figure (tab10 for names not in the table)."""
+    return CONTROLLER_COLORS.get(name, f"C{index % 10}")
+
+
+def savefig(fig, path: str | Path, dpi: int = DPI) -> Path:
+    """Save ``fig`` as PNG (creating the folder), close it and return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def ecdf(ax, values, label: str | None = None, **kwargs):
+    """Empirical CDF of the finite ``values`` on ``ax`` (a step line from 0 to the fraction)."""
+    x = np.asarray(values, dtype=float)
+    n_all = len(x)
+    x = np.sort(x[np.isfinite(x)])
+    if len(x) == 0 or n_all == 0:
+        return None
+    y = np.arange(1, len(x) + 1) / n_all
+    return ax.step(np.r_[x[0], x], np.r_[0.0, y], where="post", label=label, **kwargs)[0]
+
+
+def _groups(table: pd.DataFrame):
+    """(controller, setting, rows) in the table's order, with a line style per setting."""
+    out = []
+    style_of: dict[str, dict[str, str]] = {}
+    for (ctrl, setting), sub in table.groupby(["controller", "setting"], sort=False):
+        styles = style_of.setdefault(ctrl, {})
+        styles.setdefault(setting, _LINESTYLES[len(styles) % len(_LINESTYLES)])
+        out.append((ctrl, setting, sub, styles[setting]))
+    return out
+
+
+def _cdf_figure(table, panels, path, title):
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
+    groups = _groups(table)
+    ctrl_index = {c: i for i, c in enumerate(dict.fromkeys(table["controller"]))}
+    for ax, (column, xlabel, scale, mask_fn, log) in zip(axes[0], panels, strict=True):
+        for ctrl, setting, sub, ls in groups:
+            values = sub[column].to_numpy(float) * scale
+            values = np.where(mask_fn(sub), values, np.nan)
+            ecdf(
+                ax,
+                values,
+                label=f"{ctrl} ({setting})" if setting else ctrl,
+                color=controller_color(ctrl, ctrl_index[ctrl]),
+                linestyle=ls,
+            )
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("fraction of trials")
+        ax.set_ylim(0, 1.02)
+        if log:
+            ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+    axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle(title)
+    return savefig(fig, path)
+
+
+def _ok(sub):
+    conv = sub["converged"].to_numpy(bool)
+    div = sub["diverged"].to_numpy(bool) if "diverged" in sub else np.zeros(len(sub), bool)
+    return conv & ~div
+
+
+def _not_diverged(sub):
+    return ~sub["diverged"].to_numpy(bool) if "diverged" in sub else np.ones(len(sub), bool)
+
+
+def sweep_figures(table: pd.DataFrame, summary: pd.DataFrame, folder: str | Path) -> list[Path]:
+    """The PNG figures of a sweep in ``folder``; returns their paths.
+
+    ``convergence_time.png`` (CDF of the time to tolerance; a curve ending below 1 means the
+    remaining trials did not converge), ``path_deviation.png`` (CDFs of the RMS deviation from
+    the screw path and from the straight line), ``joint_travel.png`` (CDF of Σ∫|q̇_i| dt) and
+    ``success_rate.png`` (share of converged trials with 95 % Wilson intervals).
+    """
+    folder = Path(folder)
+    if len(table) == 0:
+        return []
+    files = [
+        _cdf_figure(
+            table,
+            [("t_converge", "time to converge [s]", 1.0, _ok, False)],
+            folder / "convergence_time.png",
+            "Convergence time (to the position and rotation tolerances)",
+        ),
+        _cdf_figure(
+            table,
+            [
+                (
+                    "rms_dev_screw",
+                    "RMS deviation from the screw path [mm]",
+                    1e3,
+                    _not_diverged,
+                    True,
+                ),
+                (
+                    "rms_dev_line",
+                    "RMS deviation from the straight line [mm]",
+                    1e3,
+                    _not_diverged,
+                    True,
+                ),
+            ],
+            folder / "path_deviation.png",
+            "Path deviation from the two reference paths",
+        ),
+        _cdf_figure(
+            table,
+            [("joint_travel", "total joint travel Σ∫|q̇ᵢ|dt [rad]", 1.0, _not_diverged, False)],
+            folder / "joint_travel.png",
+            "Joint motion",
+        ),
+    ]
+    labels = [
+        f"{r.controller} ({r.setting})" if getattr(r, "setting", "") else r.controller
+        for r in summary.itertuples()
+    ]
+    fig, ax = plt.subplots(figsize=(7.5, 0.35 * len(labels) + 1.3))
+    y = np.arange(len(labels))
+    rate = 100 * summary["success_rate"].to_numpy(float)
+    err = np.vstack(
+        [
+            rate - 100 * summary["success_lo"].to_numpy(float),
+            100 * summary["success_hi"].to_numpy(float) - rate,
+        ]
+    )
+    order = {c: i for i, c in enumerate(dict.fromkeys(summary["controller"]))}
+    colors = [controller_color(c, order[c]) for c in summary["controller"]]
+    ax.barh(y, rate, xerr=err, color=colors, capsize=3, alpha=0.85)
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 105)
+    ax.set_xlabel("converged trials [%] (95 % Wilson interval)")
+    ax.set_title(f"Success rate ({int(summary['n'].iloc[0])} trials per setting)")
+    ax.grid(axis="x", alpha=0.3)
+    files.append(savefig(fig, folder / "success_rate.png"))
+    return files
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectory figures (experiments)
+
+
+def plot_error_norms(
+    ax,
+    t,
+    curves: Mapping[str, np.ndarray],
+    *,
+    ylabel: str = "‖2 ln q̂_e‖ (rad, m)",
+    colors: Mapping[str, str] | None = None,
+    log: bool = False,
+    title: str | None = None,
+):
+    """Error norms over time, one line per label (``curves[label]`` of shape ``(T,)``)."""
+    for i, (label, y) in enumerate(curves.items()):
+        color = (colors or {}).get(label, f"C{i % 10}")
+        ax.plot(np.asarray(t), np.asarray(y), label=label, color=color)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    if log:
+        ax.set_yscale("log")
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def set_equal_3d(ax, points: np.ndarray) -> None:
+    """Equal scaling of a 3-D axis around ``points`` (N, 3)."""
+    points = np.asarray(points).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) == 0:
+        return
+    centre = 0.5 * (points.max(0) + points.min(0))
+    half = 0.5 * max(float(np.max(points.max(0) - points.min(0))), 1e-3) * 1.1
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+
+
+def plot_paths_3d(
+    ax,
+    paths: Mapping[str, np.ndarray],
+    references: Mapping[str, np.ndarray] | None = None,
+    *,
+    colors: Mapping[str, str] | None = None,
+    title: str | None = None,
+):
+    """3-D flange paths (``(T, 3)`` in metres), each with its reference path dashed.
+
+    ``references[label]`` is drawn dashed in the colour of ``paths[label]`` when the label
+    matches; other reference labels are drawn in grey. Start (circle) and goal (cross) of the
+    first path are marked.
+    """
+    references = references or {}
+    colors = dict(colors or {})
+    pts = []
+    for i, (label, p) in enumerate(paths.items()):
+        p = np.asarray(p)
+        colors.setdefault(label, f"C{i % 10}")
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colors[label], label=label, lw=1.8)
+        pts.append(p)
+    for j, (label, r) in enumerate(references.items()):
+        r = np.asarray(r)
+        ax.plot(
+            r[:, 0],
+            r[:, 1],
+            r[:, 2],
+            color=colors.get(label.split(" reference")[0], "0.5" if j % 2 == 0 else "0.25"),
+            ls="--",
+            lw=1.2,
+            label=label,
+        )
+        pts.append(r)
+    if paths:
+        first = np.asarray(next(iter(paths.values())))
+        ax.scatter(*first[0], color="k", marker="o", s=25, label="start")
+        ax.scatter(*first[-1], color="k", marker="x", s=35, label="end")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    if pts:
+        set_equal_3d(ax, np.concatenate(pts))
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left")
+
+
+def plot_joint_motion(
+    axes: Sequence,
+    t,
+    joints: Mapping[str, np.ndarray],
+    *,
+    colors: Mapping[str, str] | None = None,
+):
+    """Joint angles over time, one axis per joint (``joints[label]`` of shape ``(T, n)``)."""
+    for i, (label, q) in enumerate(joints.items()):
+        q = np.asarray(q)
+        color = (colors or {}).get(label, f"C{i % 10}")
+        for j, ax in enumerate(axes):
+            ax.plot(np.asarray(t), q[:, j] - q[0, j], color=color, label=label)
+    for j, ax in enumerate(axes):
+        ax.set_title(f"joint {j + 1}", fontsize=9)
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("q − q(0) [rad]")
+    axes[0].legend(fontsize=7)

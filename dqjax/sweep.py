@@ -1,0 +1,560 @@
+"""Chunked, resumable sweeps: random trials × controllers × gain settings -> Parquet table.
+
+A sweep is cut into chunks of ``chunk_size`` trials. Every finished chunk is written to
+``<out>/chunks/chunk-NNNNN.parquet`` atomically (written to a temporary name, then renamed), so
+an interrupted sweep resumes with ``resume=True`` and recomputes nothing that is on disk. The
+settings that decide the numbers are stored in ``<out>/config.json`` before the first chunk; a
+resume checks them against the new ones and refuses to mix two different sweeps.
+
+Output folder::
+
+    config.json        the resolved configuration (every setting, including defaults)
+    chunks/            one Parquet file per finished chunk
+    results.parquet    the merged table: one row per trial × controller × gain setting
+    summary.csv        one row per controller × gain setting, with 95 % confidence intervals
+    figures/*.png      distributions of convergence time, path deviation, joint travel; success
+
+The trials (start configurations and goals) are drawn once for the whole sweep from the seed, so
+a trial's numbers do not depend on which chunk it lands in. Each controller runs with the gains it
+reads (``Controller.gain_names``); the gain grid is expanded per controller, so a grid over the
+bounds does not repeat the unbounded laws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dqjax import config as _config
+from dqjax.config import ConfigError, SweepConfig
+
+__all__ = [
+    "SweepResult",
+    "run_sweep",
+    "controller_settings",
+    "summarize_table",
+    "format_summary",
+    "chunk_path",
+    "CONFIG_FILE",
+    "RESULTS_FILE",
+    "SUMMARY_FILE",
+]
+
+CONFIG_FILE = "config.json"
+RESULTS_FILE = "results.parquet"
+SUMMARY_FILE = "summary.csv"
+CHUNK_DIR = "chunks"
+FIGURE_DIR = "figures"
+
+# Metrics summarised with a median and its 95 % confidence interval.
+SUMMARY_METRICS = (
+    "t_converge",
+    "final_pos_err",
+    "final_rot_err",
+    "rms_dev_screw",
+    "rms_dev_line",
+    "path_length",
+    "joint_travel",
+    "peak_omega",
+    "peak_v",
+)
+
+# evaluate_chunk(cfg, context, start, stop) -> DataFrame with rows for trials [start, stop)
+ChunkEvaluator = Callable[[SweepConfig, Any, int, int], pd.DataFrame]
+ContextBuilder = Callable[[SweepConfig], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """What :func:`run_sweep` returns: the merged table, the summary and the written files."""
+
+    table: pd.DataFrame
+    summary: pd.DataFrame
+    out: Path
+    files: tuple[Path, ...]
+    complete: bool
+
+
+def chunk_path(out: str | Path, index: int) -> Path:
+    return Path(out) / CHUNK_DIR / f"chunk-{index:05d}.parquet"
+
+
+def controller_settings(cfg: SweepConfig) -> list[tuple[str, dict[str, float]]]:
+    """(controller, gains) pairs of a sweep: each controller × the grid over the gains it reads."""
+    from dqjax.controllers import get_controller  # noqa: PLC0415
+
+    out = []
+    for name in cfg.controllers:
+        ctrl = get_controller(name)
+        grid = {k: v for k, v in cfg.gains.items() if k in ctrl.gain_names}
+        sub = dataclasses.replace(cfg, gains=grid)
+        for gains in _config.gain_settings(sub):
+            full = {k: float(ctrl.default_gains[k]) for k in ctrl.gain_names}
+            full.update(gains)
+            out.append((name, full))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Storage helpers
+
+
+def _write_atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _write_parquet_atomic(table: pd.DataFrame, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    table.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def _read_chunk(path: Path, expected_rows: int) -> pd.DataFrame | None:
+    """A stored chunk, or None if it is missing, unreadable or of the wrong size."""
+    if not path.is_file():
+        return None
+    try:
+        table = pd.read_parquet(path)
+    except Exception:
+        return None
+    return table if len(table) == expected_rows else None
+
+
+def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
+    out = Path(cfg.out)
+    stored = out / CONFIG_FILE
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / CHUNK_DIR).mkdir(exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"output folder {str(out)!r} is not writable: {exc.strerror}") from None
+    has_chunks = any((out / CHUNK_DIR).glob("chunk-*.parquet"))
+    if resume:
+        if stored.is_file():
+            try:
+                old = json.loads(stored.read_text())
+            except json.JSONDecodeError:
+                raise ConfigError(f"{stored}: stored config is not valid JSON") from None
+            old_id = {k: v for k, v in old.items() if k in _config.FIELDS}
+            for key in _config.NON_IDENTITY:
+                old_id.pop(key, None)
+            new_id = _config.identity(cfg)
+            diff = sorted(k for k in set(old_id) | set(new_id) if old_id.get(k) != new_id.get(k))
+            if diff:
+                details = "; ".join(
+                    f"{k}: stored {old_id.get(k)!r}, now {new_id.get(k)!r}" for k in diff
+                )
+                raise ConfigError(
+                    f"cannot resume in {str(out)!r}: the config differs from the stored one "
+                    f"({details})"
+                )
+        elif has_chunks:
+            raise ConfigError(f"cannot resume in {str(out)!r}: chunks without a stored config.json")
+    else:
+        if stored.is_file() or has_chunks:
+            if not overwrite:
+                raise ConfigError(
+                    f"output folder {str(out)!r} already holds a sweep; use --resume to continue "
+                    "it, --overwrite to replace it, or another --out"
+                )
+            shutil.rmtree(out / CHUNK_DIR)
+            (out / CHUNK_DIR).mkdir()
+            for name in (RESULTS_FILE, SUMMARY_FILE):
+                (out / name).unlink(missing_ok=True)
+    resolved = _config.to_dict(cfg)
+    resolved["steps"] = cfg.steps
+    resolved["settings"] = [{"controller": c, "gains": g} for c, g in _safe_settings(cfg)]
+    from dqjax import __version__  # noqa: PLC0415
+
+    resolved["dqjax_version"] = __version__
+    _write_atomic_bytes(stored, (json.dumps(resolved, indent=2) + "\n").encode())
+    return out
+
+
+def _safe_settings(cfg: SweepConfig) -> list[tuple[str, dict[str, float]]]:
+    try:
+        return controller_settings(cfg)
+    except Exception:  # the controllers module is not importable: the fake-evaluator tests
+        return [(c, {}) for c in cfg.controllers]
+
+
+# --------------------------------------------------------------------------------------------
+# Summary with confidence intervals
+
+
+def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n (95 % by default)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _median_ci(x: np.ndarray, z: float = 1.959964) -> tuple[float, float, float]:
+    """Median and its distribution-free 95 % interval (order statistics, binomial ranks)."""
+    x = np.sort(x[np.isfinite(x)])
+    n = len(x)
+    if n == 0:
+        return (math.nan, math.nan, math.nan)
+    lo = int(math.floor(n / 2 - z * math.sqrt(n) / 2))
+    hi = int(math.ceil(n / 2 + z * math.sqrt(n) / 2))
+    return (float(np.median(x)), float(x[max(lo, 0)]), float(x[min(hi, n - 1)]))
+
+
+def summarize_table(table: pd.DataFrame) -> pd.DataFrame:
+    """One row per controller × gain setting × plant of a results table.
+
+    Columns: ``controller``, ``setting``, ``plant``, ``n`` (trials), ``n_diverged``,
+    ``success_rate`` with its Wilson 95 % interval ``success_lo``/``success_hi``; for every metric
+    of ``SUMMARY_METRICS`` present: ``<metric>_median``, ``<metric>_lo``, ``<metric>_hi`` (95 %
+    interval of the median, order statistics), ``<metric>_q25``, ``<metric>_q75``. The
+    ``t_converge`` statistics count converged trials only; diverged trials are left out of every
+    metric (and counted as failures in the success rate).
+    """
+    keys = [k for k in ("controller", "setting", "plant") if k in table.columns]
+    rows = []
+    for group, sub in table.groupby(keys, sort=False):
+        group = group if isinstance(group, tuple) else (group,)
+        row: dict[str, Any] = dict(zip(keys, group, strict=True))
+        conv = sub["converged"].to_numpy(bool)
+        div = sub["diverged"].to_numpy(bool) if "diverged" in sub else np.zeros(len(sub), bool)
+        ok = conv & ~div
+        row["n"] = len(sub)
+        row["n_diverged"] = int(div.sum())
+        row["success_rate"] = float(ok.mean())
+        row["success_lo"], row["success_hi"] = _wilson(int(ok.sum()), len(sub))
+        for metric in SUMMARY_METRICS:
+            if metric not in sub:
+                continue
+            values = sub[metric].to_numpy(float)
+            values = values[ok] if metric == "t_converge" else values[~div]
+            med, lo, hi = _median_ci(values)
+            finite = values[np.isfinite(values)]
+            q25, q75 = np.quantile(finite, [0.25, 0.75]) if len(finite) else (np.nan, np.nan)
+            row.update(
+                {
+                    f"{metric}_median": med,
+                    f"{metric}_lo": lo,
+                    f"{metric}_hi": hi,
+                    f"{metric}_q25": float(q25),
+                    f"{metric}_q75": float(q75),
+                }
+            )
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def format_summary(summary: pd.DataFrame) -> str:
+    """The summary as a fixed-width text table (medians with 95 % intervals)."""
+
+    def ci(row, metric, scale, fmt):
+        med = row.get(f"{metric}_median", math.nan)
+        if not np.isfinite(med):
+            return "-"
+        lo, hi = row[f"{metric}_lo"] * scale, row[f"{metric}_hi"] * scale
+        return f"{med * scale:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+    lines = []
+    header = (
+        f"{'controller':<14}{'gains':<34}{'n':>6}  {'success % [95% CI]':<20}"
+        f"{'t_conv s [CI]':<22}{'rms dev screw mm':<24}{'rms dev line mm':<24}"
+        f"{'joint travel rad':<22}"
+    )
+    lines.append(header)
+    lines.append("-" * len(header))
+    for _, row in summary.iterrows():
+        succ = (
+            f"{100 * row['success_rate']:.1f} [{100 * row['success_lo']:.1f}, "
+            f"{100 * row['success_hi']:.1f}]"
+        )
+        lines.append(
+            f"{row['controller']:<14}{str(row.get('setting', '')):<34}{row['n']:>6}  {succ:<20}"
+            f"{ci(row, 't_converge', 1, '.2f'):<22}{ci(row, 'rms_dev_screw', 1e3, '.2f'):<24}"
+            f"{ci(row, 'rms_dev_line', 1e3, '.2f'):<24}{ci(row, 'joint_travel', 1, '.2f'):<22}"
+        )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# The sweep
+
+
+def _order(table: pd.DataFrame, cfg: SweepConfig) -> pd.DataFrame:
+    ctrl_rank = {c: i for i, c in enumerate(cfg.controllers)}
+    key = table["controller"].map(ctrl_rank)
+    cols = ["_c", "setting_index", "trial"] if "setting_index" in table else ["_c", "trial"]
+    return (
+        table.assign(_c=key)
+        .sort_values(cols, kind="stable")
+        .drop(columns="_c")
+        .reset_index(drop=True)
+    )
+
+
+def run_sweep(
+    cfg: SweepConfig,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    figures: bool = True,
+    stop_after: int | None = None,
+    context_builder: ContextBuilder | None = None,
+    evaluate_chunk: ChunkEvaluator | None = None,
+    log: Callable[[str], None] | None = None,
+) -> SweepResult:
+    """Run (or resume) the sweep ``cfg`` chunk by chunk and write its outputs to ``cfg.out``.
+
+    Args:
+        cfg: a validated :class:`~dqjax.config.SweepConfig`.
+        resume: keep the chunks already on disk (their config must match); otherwise an output
+            folder that already holds a sweep is an error unless ``overwrite``.
+        overwrite: delete a previous sweep in ``cfg.out`` first.
+        progress: show a tqdm bar over chunks (on stderr).
+        figures: write the PNG figures at the end.
+        stop_after: stop after computing this many new chunks (to test resuming); the merged
+            outputs are then not written and ``complete`` is False.
+        context_builder, evaluate_chunk: replace the trial sampler and the evaluator (tests).
+
+    Returns:
+        :class:`SweepResult`; ``table`` holds the rows of every finished chunk.
+
+    Raises:
+        ConfigError: unwritable folder, a resume with a different config, a folder in use.
+    """
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    context_builder = context_builder or build_context
+    evaluate_chunk = evaluate_chunk or evaluate_chunk_rollout
+    out = _prepare_out(cfg, resume, overwrite)
+    n_chunks = cfg.n_chunks
+    spans = [
+        (i * cfg.chunk_size, min(cfg.trials, (i + 1) * cfg.chunk_size)) for i in range(n_chunks)
+    ]
+    n_settings = max(1, len(_safe_settings(cfg)))
+    tables: dict[int, pd.DataFrame] = {}
+    if resume:
+        for i, (a, b) in enumerate(spans):
+            t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
+            if t is not None:
+                tables[i] = t
+        if tables:
+            log(f"resuming: {len(tables)} of {n_chunks} chunks already on disk in {out}")
+    todo = [i for i in range(n_chunks) if i not in tables]
+    context = context_builder(cfg) if todo else None
+    bar = tqdm(
+        total=n_chunks,
+        initial=n_chunks - len(todo),
+        desc="sweep",
+        unit="chunk",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    computed = 0
+    trial_steps = 0
+    t_start = time.perf_counter()
+    try:
+        for i in todo:
+            if stop_after is not None and computed >= stop_after:
+                break
+            a, b = spans[i]
+            table = evaluate_chunk(cfg, context, a, b)
+            table = table.assign(chunk=i)
+            _write_parquet_atomic(table, chunk_path(out, i))
+            tables[i] = table
+            computed += 1
+            trial_steps += len(table) * cfg.steps
+            rate = trial_steps / max(time.perf_counter() - t_start, 1e-9)
+            bar.set_postfix_str(f"{rate:.3g} trial-steps/s")
+            bar.update(1)
+    finally:
+        bar.close()
+    complete = len(tables) == n_chunks
+    if tables:
+        merged = pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
+        merged = _order(merged, cfg)
+    else:
+        merged = pd.DataFrame()
+    files: list[Path] = [out / CONFIG_FILE] + [chunk_path(out, i) for i in sorted(tables)]
+    if not complete:
+        log(f"stopped after {len(tables)} of {n_chunks} chunks; run again with --resume to finish")
+        return SweepResult(merged, pd.DataFrame(), out, tuple(files), False)
+    summary = summarize_table(merged)
+    _write_parquet_atomic(merged, out / RESULTS_FILE)
+    tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
+    summary.to_csv(tmp, index=False)
+    os.replace(tmp, out / SUMMARY_FILE)
+    files += [out / RESULTS_FILE, out / SUMMARY_FILE]
+    if figures:
+        from dqjax import plotting  # noqa: PLC0415
+
+        files += plotting.sweep_figures(merged, summary, out / FIGURE_DIR)
+    return SweepResult(merged, summary, out, tuple(files), True)
+
+
+def settings_table(settings: Sequence[tuple[str, dict[str, float]]]) -> pd.DataFrame:
+    """The (controller, gains) pairs as a table with a ``setting`` label (used in tests/docs)."""
+    return pd.DataFrame(
+        [
+            {"controller": c, "setting_index": i, "setting": _config.setting_label(g), **g}
+            for i, (c, g) in enumerate(settings)
+        ]
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The default evaluator: dqjax.trials for the trials, dqjax.rollout for the closed loop
+
+GAIN_COLUMNS = _config.GAIN_NAMES
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepContext:
+    """The trials of a whole sweep (numpy, drawn once from the seed) and the chain."""
+
+    chain: Any
+    q0: np.ndarray  # (trials, n)
+    goal: np.ndarray  # (trials, 8)
+    trial_info: pd.DataFrame  # per trial: theta_0, d_0, dist_0 (+ sampler flags)
+    settings: tuple[tuple[str, dict[str, float]], ...]
+
+
+def sample_trials(cfg: SweepConfig, chain) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Start configurations and goals of ``cfg.trials`` trials from ``cfg.seed``.
+
+    Returns ``(q0 (N, n), goal (N, 8), extra)``, where ``extra`` holds per-trial flags of the
+    sampler (e.g. ``reachable``) when it reports them.
+    """
+    import jax  # noqa: PLC0415
+
+    from dqjax import trials as trials_mod  # noqa: PLC0415
+
+    key = jax.random.PRNGKey(cfg.seed)
+    if cfg.goal == "screw":
+        batch = trials_mod.screw_goals(
+            chain,
+            key,
+            cfg.trials,
+            angle_range=cfg.angle_range,
+            translation_range=cfg.translation_range,
+            axis_offset=cfg.axis_offset,
+            dtype=cfg.dtype,
+        )
+    else:
+        batch = trials_mod.configuration_goals(chain, key, cfg.trials, dtype=cfg.dtype)
+    q0 = np.asarray(batch.q0)
+    goal = np.asarray(batch.goal)
+    extra = {}
+    for name in ("reachable", "valid", "in_workspace"):
+        value = getattr(batch, name, None)
+        if value is not None:
+            extra[name] = np.asarray(value)
+    return q0, goal, extra
+
+
+def build_context(cfg: SweepConfig) -> SweepContext:
+    """Draw the trials of ``cfg`` and compute their initial error screws."""
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    from dqjax import dq  # noqa: PLC0415
+    from dqjax.kinematics import forward_kinematics, panda  # noqa: PLC0415
+
+    chain = panda()
+    q0, goal, extra = sample_trials(cfg, chain)
+    pose0 = forward_kinematics(chain, jnp.asarray(q0))
+    sp = dq.screw_parameters(dq.error(jnp.asarray(goal), pose0))
+    dist = jnp.linalg.norm(dq.translation(jnp.asarray(goal)) - dq.translation(pose0), axis=-1)
+    info = pd.DataFrame(
+        {
+            "trial": np.arange(cfg.trials),
+            "theta_0": np.asarray(sp.theta, float),
+            "d_0": np.asarray(sp.d, float),
+            "dist_0": np.asarray(dist, float),
+            **{k: v.astype(bool) for k, v in extra.items()},
+        }
+    )
+    return SweepContext(chain, q0, goal, info, tuple(controller_settings(cfg)))
+
+
+def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop: int):
+    """Rows of trials ``[start, stop)``: every controller × its gain settings, one rollout each.
+
+    The chunk is padded to ``min(chunk_size, trials)`` trials (so every chunk has the same shapes
+    and compiles once); the gain settings of one controller run in the same batch (gains are
+    arrays of shape ``(S, 1)`` broadcasting against ``(S, B)`` trials).
+    """
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    from dqjax.rollout import rollout  # noqa: PLC0415
+
+    width = min(cfg.chunk_size, cfg.trials)
+    idx = np.arange(start, stop)
+    padded = np.concatenate([idx, np.full(width - len(idx), idx[-1])])
+    q0 = ctx.q0[padded]
+    goal = ctx.goal[padded]
+    plant_options = {"tau": cfg.tau} if cfg.plant == "lag" else None
+    frames = []
+    by_controller: dict[str, list[tuple[int, dict[str, float]]]] = {}
+    for i, (name, gains) in enumerate(ctx.settings):
+        by_controller.setdefault(name, []).append((i, gains))
+    info = ctx.trial_info.iloc[idx].reset_index(drop=True)
+    for name, group in by_controller.items():
+        S = len(group)
+        gains = {
+            k: jnp.asarray([g[k] for _, g in group], dtype=cfg.dtype)[:, None] for k in group[0][1]
+        }
+        q0_b = jnp.broadcast_to(jnp.asarray(q0, cfg.dtype), (S, *q0.shape))
+        goal_b = jnp.broadcast_to(jnp.asarray(goal, cfg.dtype), (S, *goal.shape))
+        res = rollout(
+            ctx.chain,
+            name,
+            gains,
+            q0_b,
+            goal_b,
+            plant=cfg.plant,
+            plant_options=plant_options,
+            dt=cfg.dt,
+            steps=cfg.steps,
+            tolerance=(cfg.pos_tol, cfg.rot_tol),
+        )
+        m = {k: np.asarray(v)[:, : len(idx)] for k, v in res.metrics.items()}
+        for s, (setting_index, g) in enumerate(group):
+            row = {
+                "trial": idx,
+                "controller": name,
+                "setting_index": setting_index,
+                "setting": _config.setting_label(g),
+                **{k: g.get(k, np.nan) for k in GAIN_COLUMNS},
+                "plant": cfg.plant,
+                "tau": cfg.tau if cfg.plant == "lag" else np.nan,
+                "goal_sampler": cfg.goal,
+                "seed": cfg.seed,
+                "dt": cfg.dt,
+                "steps": cfg.steps,
+            }
+            frame = pd.DataFrame(row)
+            frame = pd.concat([frame, info.drop(columns="trial")], axis=1)
+            metric_frame = pd.DataFrame({k: v[s] for k, v in m.items()})
+            frames.append(pd.concat([frame, metric_frame], axis=1))
+    return pd.concat(frames, ignore_index=True)
