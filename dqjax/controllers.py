@@ -280,7 +280,8 @@ class Controller:
         law: ``law(gains, pose, goal) -> (..., 6)``.
         jacobian: ``"spatial"`` (the law returns ``(ω, v_O)``, solve with ``J_s``) or
             ``"geometric"`` (``(ω, ṗ)``, solve with ``J_g``).
-        default_gains: the gains used when a name is missing (plain floats).
+        default_gains: the gains used when a name is missing (a dict of plain floats; do not
+            mutate it).
         gain_names: the names the law reads, in a fixed order.
         equation: the paper's equation number(s).
         doc: one line on the law.
@@ -289,7 +290,7 @@ class Controller:
     name: str
     law: Callable[[Gains, Array, Array], Array]
     jacobian: Literal["spatial", "geometric"]
-    default_gains: Mapping[str, float] = dataclasses.field(compare=False)
+    default_gains: dict[str, float] = dataclasses.field(compare=False)
     gain_names: tuple[str, ...]
     equation: str = ""
     doc: str = ""
@@ -303,7 +304,7 @@ def _make(name, law, jacobian, defaults, equation, doc) -> Controller:
         name=name,
         law=law,
         jacobian=jacobian,
-        default_gains=MappingProxyType(dict(defaults)),
+        default_gains=dict(defaults),
         gain_names=tuple(defaults),
         equation=equation,
         doc=doc,
