@@ -1,0 +1,92 @@
+<!--
+  Franka Emika Panda arm, kinematics only (no meshes, no hand), for dqjax.
+
+  Built from Franka's published modified Denavit-Hartenberg parameters (Craig's convention):
+  frame i is reached from frame i-1 by Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta_i) Tz(d_i), with
+
+      joint   a_{i-1} [m]   d_i [m]   alpha_{i-1} [rad]
+        1       0            0.333       0
+        2       0            0           -pi/2
+        3       0            0.316        pi/2
+        4       0.0825       0            pi/2
+        5      -0.0825       0.384       -pi/2
+        6       0            0            pi/2
+        7       0.088        0            pi/2
+      flange    0            0.107        0
+
+  Each body below is the DH frame of its joint: pos = (a, -d sin(alpha), d cos(alpha)),
+  quat = (cos(alpha/2), sin(alpha/2), 0, 0), and its hinge turns about the body's z axis through
+  the body origin. The site "flange" is 0.107 m along joint 7's z axis. qpos = 0 is the DH zero
+  configuration (no joint has a `ref`).
+
+  Joint position limits are the joints' `range` (rad); joint velocity limits (rad/s) are the
+  custom numeric "velocity_limit" (one value per joint, in joint order). The capsules only make
+  the arm visible (contacts are off); their masses are nominal.
+-->
+<mujoco model="panda">
+  <compiler angle="radian" autolimits="true"/>
+  <option gravity="0 0 -9.81"/>
+
+  <custom>
+    <numeric name="velocity_limit" data="2.175 2.175 2.175 2.175 2.61 2.61 2.61"/>
+  </custom>
+
+  <default>
+    <joint type="hinge" axis="0 0 1" damping="0"/>
+    <geom type="capsule" contype="0" conaffinity="0" density="1000" rgba="0.92 0.92 0.95 1"/>
+    <default class="dark">
+      <geom rgba="0.25 0.25 0.28 1"/>
+    </default>
+  </default>
+
+  <visual>
+    <global offwidth="1280" offheight="960"/>
+  </visual>
+
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.85 0.85 0.85" rgb2="0.7 0.7 0.7"
+             width="512" height="512"/>
+    <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+  </asset>
+
+  <worldbody>
+    <light name="top" pos="0 0 2.5" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="1.5 1.5 0.05" material="grid"/>
+    <geom name="base" class="dark" size="0.06" fromto="0 0 0 0 0 0.1"/>
+    <camera name="front" pos="1.6 0 0.7" xyaxes="0 1 0 -0.3 0 1"/>
+
+    <body name="link1" pos="0 0 0.333">
+      <joint name="joint1" range="-2.8973 2.8973"/>
+      <geom name="link1" size="0.06" fromto="0 0 -0.2 0 0 0"/>
+      <body name="link2" quat="0.7071067811865476 -0.7071067811865476 0 0">
+        <joint name="joint2" range="-1.7628 1.7628"/>
+        <geom name="link2" class="dark" size="0.06" fromto="0 0 -0.06 0 0 0.06"/>
+        <geom name="link2_arm" size="0.06" fromto="0 0 0 0 -0.316 0"/>
+        <body name="link3" pos="0 -0.316 0" quat="0.7071067811865476 0.7071067811865476 0 0">
+          <joint name="joint3" range="-2.8973 2.8973"/>
+          <geom name="link3" size="0.055" fromto="0 0 0 0.0825 0 0"/>
+          <body name="link4" pos="0.0825 0 0" quat="0.7071067811865476 0.7071067811865476 0 0">
+            <joint name="joint4" range="-3.0718 -0.0698"/>
+            <geom name="link4" class="dark" size="0.055" fromto="0 0 -0.05 0 0 0.05"/>
+            <geom name="link4_arm" size="0.055" fromto="0 0 0 -0.0825 0.384 0"/>
+            <body name="link5" pos="-0.0825 0.384 0"
+                  quat="0.7071067811865476 -0.7071067811865476 0 0">
+              <joint name="joint5" range="-2.8973 2.8973"/>
+              <geom name="link5" size="0.05" fromto="0 0 -0.05 0 0 0"/>
+              <body name="link6" quat="0.7071067811865476 0.7071067811865476 0 0">
+                <joint name="joint6" range="-0.0175 3.7525"/>
+                <geom name="link6" class="dark" size="0.05" fromto="0 0 -0.04 0 0 0.04"/>
+                <geom name="link6_arm" size="0.045" fromto="0 0 0 0.088 0 0"/>
+                <body name="link7" pos="0.088 0 0" quat="0.7071067811865476 0.7071067811865476 0 0">
+                  <joint name="joint7" range="-2.8973 2.8973"/>
+                  <geom name="link7" class="dark" size="0.045" fromto="0 0 -0.03 0 0 0.107"/>
+                  <site name="flange" pos="0 0 0.107" size="0.01" rgba="1 0.3 0.2 1"/>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>

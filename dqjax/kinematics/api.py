@@ -1,0 +1,126 @@
+"""Forward kinematics and Jacobians of a :class:`~dqjax.kinematics.Chain`, by backend name.
+
+Backends (same outputs; see ``docs/kinematics.md``):
+
+- ``"dq"`` (default): product of exponentials in dual quaternions (``dq_backend``); fast on CPU
+  and GPU, differentiable, float32 and float64.
+- ``"mjx"``: MuJoCo MJX (``mjx.kinematics`` + ``mjx.jac``); the reference engine, slow on CPU.
+
+All functions take joint angles ``q`` of shape ``(..., n)`` with any leading batch shape and work
+under ``jit``, ``vmap`` and ``grad``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from dqjax._numerics import check_last_dim, cross
+from dqjax.kinematics import dq_backend
+from dqjax.kinematics.chain import Chain
+
+__all__ = [
+    "BACKENDS",
+    "forward_kinematics",
+    "spatial_jacobian",
+    "geometric_jacobian",
+    "kinematics",
+    "spatial_to_geometric",
+    "geometric_to_spatial",
+]
+
+BACKENDS = ("dq", "mjx")
+
+
+def _check(chain, q, backend: str):
+    if not isinstance(chain, Chain):
+        raise TypeError(f"chain must be a dqjax.kinematics.Chain, got {type(chain).__name__}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown kinematics backend {backend!r}; valid backends: {BACKENDS}")
+    return check_last_dim(q, chain.n_joints, "q")
+
+
+def _mjx(chain, q):
+    from dqjax.kinematics import mjx_backend
+
+    return mjx_backend.kinematics(chain, q)
+
+
+def spatial_to_geometric(
+    J_s: Float[ArrayLike, "*b 6 n"], p: Float[ArrayLike, "*b 3"]
+) -> Float[Array, "*b 6 n"]:
+    """``J_g = [[I, 0], [−[p]×, I]] J_s``: rows ``(ω, ṗ)`` with ``ṗ = v_O + ω × p`` (math.md §6)."""
+    J_s, p = jnp.asarray(J_s), jnp.asarray(p)
+    w, v = J_s[..., :3, :], J_s[..., 3:, :]
+    pv = p[..., None, :]  # (..., 1, 3): broadcast over the columns
+    wT = jnp.swapaxes(w, -1, -2)  # (..., n, 3)
+    return jnp.concatenate([w, v + jnp.swapaxes(cross(wT, pv), -1, -2)], axis=-2)
+
+
+def geometric_to_spatial(
+    J_g: Float[ArrayLike, "*b 6 n"], p: Float[ArrayLike, "*b 3"]
+) -> Float[Array, "*b 6 n"]:
+    """``J_s = [[I, 0], [[p]×, I]] J_g``: rows ``(ω, v_O)`` with ``v_O = ṗ − ω × p = ṗ + p × ω``."""
+    J_g, p = jnp.asarray(J_g), jnp.asarray(p)
+    w, v = J_g[..., :3, :], J_g[..., 3:, :]
+    wT = jnp.swapaxes(w, -1, -2)
+    return jnp.concatenate([w, v + jnp.swapaxes(cross(p[..., None, :], wT), -1, -2)], axis=-2)
+
+
+def _position(pose):
+    from dqjax.dq import _translation
+
+    return _translation(pose)
+
+
+def forward_kinematics(
+    chain: Chain, q: Float[ArrayLike, "*b n"], backend: str = "dq"
+) -> Float[Array, "*b 8"]:
+    """Flange pose in the base frame, a unit dual quaternion ``(..., 8)`` (``base_T_flange``).
+
+    ``q̂(q) = exp(½ q_1 Ŝ_1) ∘ … ∘ exp(½ q_n Ŝ_n) ∘ q̂_home`` (math.md §6). The sign of ``q̂`` is the
+    continuous one of the product for ``"dq"`` and ``r_w ≥ 0`` for ``"mjx"`` (same pose).
+    """
+    q = _check(chain, q, backend)
+    if backend == "dq":
+        return dq_backend.forward_kinematics(chain.screws, chain.home, q)
+    return _mjx(chain, q)[0]
+
+
+def spatial_jacobian(
+    chain: Chain, q: Float[ArrayLike, "*b n"], backend: str = "dq"
+) -> Float[Array, "*b 6 n"]:
+    """Spatial (screw) Jacobian ``(..., 6, n)``: rows ``(ω, v_O)``, ``ξ = J_s q̇`` (eq. 39, §6).
+
+    Column ``i`` is joint ``i``'s screw ``(u_i, p_i × u_i)`` in the base frame at ``q``.
+    """
+    q = _check(chain, q, backend)
+    if backend == "dq":
+        return dq_backend.spatial_jacobian(chain.screws, chain.home, q)
+    return _mjx(chain, q)[1]
+
+
+def geometric_jacobian(
+    chain: Chain, q: Float[ArrayLike, "*b n"], backend: str = "dq"
+) -> Float[Array, "*b 6 n"]:
+    """Geometric Jacobian at the flange ``(..., 6, n)``: rows ``(ω, ṗ_flange)`` (math.md §6)."""
+    q = _check(chain, q, backend)
+    if backend == "dq":
+        pose, J_s = dq_backend.kinematics(chain.screws, chain.home, q)
+        return spatial_to_geometric(J_s, _position(pose))
+    return _mjx(chain, q)[2]
+
+
+def kinematics(
+    chain: Chain, q: Float[ArrayLike, "*b n"], backend: str = "dq"
+) -> tuple[Float[Array, "*b 8"], Float[Array, "*b 6 n"]]:
+    """Flange pose ``(..., 8)`` and spatial Jacobian ``(..., 6, n)`` in one pass (the hot loop).
+
+    Shares the joints' sin/cos and partial products between the two. The geometric Jacobian
+    follows cheaply: ``spatial_to_geometric(J_s, dq.translation(pose))``.
+    """
+    q = _check(chain, q, backend)
+    if backend == "dq":
+        return dq_backend.kinematics(chain.screws, chain.home, q)
+    pose, J_s, _ = _mjx(chain, q)
+    return pose, J_s

@@ -1,0 +1,238 @@
+"""A serial kinematic chain read from a MuJoCo model: joint screws, home pose and limits.
+
+The chain is what every backend needs to evaluate the arm: the screw ``Ŝ_i = (u_i, p_i × u_i)`` of
+each hinge in the base frame at ``q = 0`` (math.md §6), the flange pose ``q̂_home`` at ``q = 0``, and
+the joints' position and velocity limits. Everything is read from the ``MjModel`` (joint axes
+``xaxis`` and anchors ``xanchor`` and the site pose after ``mj_kinematics`` at ``qpos = 0``), so a
+model is never typed in twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib.resources
+from typing import Any
+
+import jax
+import mujoco
+import numpy as np
+
+__all__ = ["Chain", "chain_from_mujoco", "panda", "panda_mjcf_path"]
+
+
+class _Static:
+    """Wrap an object (an ``MjModel``) as static pytree data compared and hashed by identity."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj: Any):
+        self.obj = obj
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Static) and other.obj is self.obj
+
+    def __hash__(self) -> int:
+        return id(self.obj)
+
+    def __repr__(self) -> str:
+        return f"<{type(self.obj).__name__}>"
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["screws", "home", "lower", "upper", "velocity_limit"],
+    meta_fields=["n_joints", "joint_names", "site", "qpos_adr", "dof_adr", "body_id", "_mj"],
+)
+@dataclasses.dataclass(frozen=True, eq=False)
+class Chain:
+    """A serial chain of ``n`` hinge joints ending at a site (the "flange"); a JAX pytree.
+
+    Array fields (pytree leaves, float64 numpy arrays as read; backends cast them to the dtype of
+    ``q``, and ``jax.grad`` can reach them):
+
+    - ``screws`` ``(n, 6)``: joint screws ``(u_i, p_i × u_i)`` at ``q = 0`` in the base frame, rows
+      in joint order from the base; ``u_i`` the unit axis, ``p_i`` its anchor (math.md §6).
+    - ``home`` ``(8,)``: the site's pose in the base frame at ``q = 0``, a unit dual quaternion
+      ``(r, s)`` with ``r_w ≥ 0``.
+    - ``lower``, ``upper`` ``(n,)``: joint position limits (rad); ``±inf`` for unlimited joints.
+    - ``velocity_limit`` ``(n,)``: joint speed limits (rad/s); ``inf`` where the model has none.
+
+    Static fields (pytree metadata): ``n_joints``; ``joint_names``; ``site``; ``qpos_adr`` and
+    ``dof_adr`` (each joint's address in ``qpos`` / ``qvel``); ``body_id`` (the site's body); and
+    the ``MjModel`` (``mj_model`` property) for the ``"mjx"`` backend and MuJoCo references.
+
+    Build one with :func:`chain_from_mujoco` or :func:`panda`.
+    """
+
+    screws: Any
+    home: Any
+    lower: Any
+    upper: Any
+    velocity_limit: Any
+    n_joints: int
+    joint_names: tuple[str, ...]
+    site: str
+    qpos_adr: tuple[int, ...]
+    dof_adr: tuple[int, ...]
+    body_id: int
+    _mj: _Static
+
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        """The ``MjModel`` the chain was read from."""
+        return self._mj.obj
+
+    @property
+    def site_id(self) -> int:
+        return mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, self.site)
+
+    def __repr__(self) -> str:
+        return f"Chain(n_joints={self.n_joints}, joints={self.joint_names}, site={self.site!r})"
+
+
+def _name(model: mujoco.MjModel, obj, i: int) -> str:
+    return mujoco.mj_id2name(model, obj, i) or f"#{i}"
+
+
+def _dq_from_matrix_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Unit dual quaternion (float64 numpy, ``r_w ≥ 0``) of a rotation matrix and position."""
+    r = np.empty(4)
+    mujoco.mju_mat2Quat(r, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    r /= np.linalg.norm(r)
+    if r[0] < 0:
+        r = -r
+    w, x, y, z = r
+    tx, ty, tz = t
+    # s = ½ (0, t) ∘ r
+    s = 0.5 * np.array(
+        [
+            -(tx * x + ty * y + tz * z),
+            tx * w + ty * z - tz * y,
+            ty * w + tz * x - tx * z,
+            tz * w + tx * y - ty * x,
+        ]
+    )
+    return np.concatenate([r, s])
+
+
+def chain_from_mujoco(
+    model: mujoco.MjModel,
+    site: str = "flange",
+    velocity_limit: str | np.ndarray | None = "velocity_limit",
+) -> Chain:
+    """Read the serial hinge chain from the world to ``site`` out of a MuJoCo model.
+
+    Args:
+        model: an ``mujoco.MjModel`` whose every joint is a hinge on the path from the world body
+            to the body of ``site`` (bodies without joints are allowed anywhere; joints elsewhere,
+            free/ball/slide joints, or equality constraints on the chain are not).
+        site: name of the end site (the flange).
+        velocity_limit: name of a custom numeric field with one speed limit (rad/s) per chain
+            joint, or an array of ``n`` limits, or ``None`` (no limits: ``inf``). A missing
+            numeric field also gives ``inf``.
+
+    Returns:
+        A :class:`Chain`; joints ordered from the base to the site.
+
+    Raises:
+        TypeError: ``model`` is not an ``MjModel``.
+        ValueError: unknown site, a joint that is not a hinge, a joint off the path to the site
+            (a branch), no joint at all, or velocity limits of the wrong size.
+    """
+    if not isinstance(model, mujoco.MjModel):
+        raise TypeError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+    site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
+    if site_id < 0:
+        sites = [_name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)]
+        raise ValueError(f"site {site!r} is not in the model; its sites are {sites}")
+    body = int(model.site_bodyid[site_id])
+
+    # Bodies from the site's body up to (not including) the world, then reversed: base first.
+    path = []
+    b = body
+    while b != 0:
+        path.append(b)
+        b = int(model.body_parentid[b])
+    path.reverse()
+
+    joints = []
+    for b in path:
+        start, num = int(model.body_jntadr[b]), int(model.body_jntnum[b])
+        joints.extend(range(start, start + num))
+    for j in range(model.njnt):
+        jname = _name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+        if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+            kind = mujoco.mjtJoint(model.jnt_type[j]).name
+            raise ValueError(
+                f"model is not a serial hinge chain: joint {jname!r} is of type {kind}; "
+                "only hinge joints are supported"
+            )
+        if j not in joints:
+            jbody = _name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.jnt_bodyid[j]))
+            raise ValueError(
+                f"model is not a serial hinge chain to site {site!r}: joint {jname!r} (body "
+                f"{jbody!r}) is not on the path from the world to the site (a branch)"
+            )
+    if not joints:
+        raise ValueError(f"model has no hinge joint on the path from the world to site {site!r}")
+    n = len(joints)
+
+    data = mujoco.MjData(model)
+    data.qpos[:] = 0.0
+    mujoco.mj_kinematics(model, data)
+    axes = np.array(data.xaxis[joints], dtype=np.float64)
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    anchors = np.array(data.xanchor[joints], dtype=np.float64)
+    screws = np.concatenate([axes, np.cross(anchors, axes)], axis=-1)
+    home = _dq_from_matrix_np(data.site_xmat[site_id].reshape(3, 3), data.site_xpos[site_id])
+
+    limited = np.asarray(model.jnt_limited[joints], dtype=bool)
+    rng = np.asarray(model.jnt_range[joints], dtype=np.float64)
+    lower = np.where(limited, rng[:, 0], -np.inf)
+    upper = np.where(limited, rng[:, 1], np.inf)
+
+    if velocity_limit is None:
+        vel = np.full(n, np.inf)
+    elif isinstance(velocity_limit, str):
+        nid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, velocity_limit)
+        if nid < 0:
+            vel = np.full(n, np.inf)
+        else:
+            adr, size = int(model.numeric_adr[nid]), int(model.numeric_size[nid])
+            vel = np.array(model.numeric_data[adr : adr + size], dtype=np.float64)
+    else:
+        vel = np.asarray(velocity_limit, dtype=np.float64)
+    if vel.shape != (n,):
+        raise ValueError(
+            f"velocity_limit must give one value per chain joint ({n}), got shape {vel.shape}"
+        )
+    if np.any(vel <= 0):
+        raise ValueError(f"velocity_limit must be positive, got {vel}")
+
+    return Chain(
+        screws=screws,
+        home=home,
+        lower=lower,
+        upper=upper,
+        velocity_limit=vel,
+        n_joints=n,
+        joint_names=tuple(_name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints),
+        site=site,
+        qpos_adr=tuple(int(model.jnt_qposadr[j]) for j in joints),
+        dof_adr=tuple(int(model.jnt_dofadr[j]) for j in joints),
+        body_id=body,
+        _mj=_Static(model),
+    )
+
+
+def panda_mjcf_path() -> str:
+    """Path of the shipped Panda MJCF file (``dqjax/assets/panda.xml``)."""
+    return str(importlib.resources.files("dqjax").joinpath("assets", "panda.xml"))
+
+
+@functools.lru_cache(maxsize=1)
+def panda() -> Chain:
+    """The :class:`Chain` of the shipped Franka Panda (7 hinges, site ``"flange"``); cached."""
+    model = mujoco.MjModel.from_xml_path(panda_mjcf_path())
+    return chain_from_mujoco(model, site="flange")

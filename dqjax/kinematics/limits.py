@@ -1,0 +1,87 @@
+"""Joint position and velocity limits of a chain, and random configurations within them."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from dqjax._numerics import check_last_dim
+from dqjax.kinematics.chain import Chain
+
+__all__ = [
+    "clamp_to_limits",
+    "limit_violations",
+    "velocity_violations",
+    "clamp_velocity",
+    "sample_configurations",
+]
+
+
+def _check_chain(chain) -> Chain:
+    if not isinstance(chain, Chain):
+        raise TypeError(f"chain must be a dqjax.kinematics.Chain, got {type(chain).__name__}")
+    return chain
+
+
+def _q(chain: Chain, q, name: str) -> Array:
+    return check_last_dim(q, _check_chain(chain).n_joints, name)
+
+
+def clamp_to_limits(chain: Chain, q: Float[ArrayLike, "*b n"]) -> Float[Array, "*b n"]:
+    """Joint angles clipped into ``[lower, upper]`` element-wise (``(..., n)``)."""
+    q = _q(chain, q, "q")
+    lo = jnp.asarray(chain.lower, q.dtype)
+    hi = jnp.asarray(chain.upper, q.dtype)
+    return jnp.clip(q, lo, hi)
+
+
+def limit_violations(chain: Chain, q: Float[ArrayLike, "*b n"]) -> Bool[Array, "*b n"]:
+    """``True`` where a joint angle is outside its position limits (strictly), ``(..., n)``."""
+    q = _q(chain, q, "q")
+    return (q < jnp.asarray(chain.lower, q.dtype)) | (q > jnp.asarray(chain.upper, q.dtype))
+
+
+def velocity_violations(chain: Chain, q_dot: Float[ArrayLike, "*b n"]) -> Bool[Array, "*b n"]:
+    """``True`` where ``|q̇_i|`` exceeds the joint's velocity limit (strictly), ``(..., n)``."""
+    q_dot = _q(chain, q_dot, "q_dot")
+    return jnp.abs(q_dot) > jnp.asarray(chain.velocity_limit, q_dot.dtype)
+
+
+def clamp_velocity(chain: Chain, q_dot: Float[ArrayLike, "*b n"]) -> Float[Array, "*b n"]:
+    """Joint velocities clipped element-wise into ``[−v_max, v_max]`` (``(..., n)``)."""
+    q_dot = _q(chain, q_dot, "q_dot")
+    v = jnp.asarray(chain.velocity_limit, q_dot.dtype)
+    return jnp.clip(q_dot, -v, v)
+
+
+def sample_configurations(
+    chain: Chain,
+    key: Array,
+    shape: tuple[int, ...] = (),
+    margin: float = 0.1,
+    dtype=None,
+) -> Float[Array, "*shape n"]:
+    """Joint angles ``(*shape, n)`` drawn uniformly in ``[lower + margin, upper − margin]``.
+
+    Reproducible from ``key``. A joint without limits is drawn in ``[−π + margin, π − margin]``.
+
+    Raises:
+        ValueError: ``margin`` is negative or leaves an empty interval for some joint.
+    """
+    _check_chain(chain)
+    if isinstance(shape, int):
+        shape = (shape,)
+    shape = tuple(int(s) for s in shape)
+    if not np.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+    lower = np.where(np.isfinite(chain.lower), chain.lower, -np.pi) + margin
+    upper = np.where(np.isfinite(chain.upper), chain.upper, np.pi) - margin
+    if np.any(lower >= upper):
+        bad = [chain.joint_names[i] for i in np.flatnonzero(lower >= upper)]
+        raise ValueError(f"margin={margin} leaves no room within the limits of joints {bad}")
+    dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
+    u = jax.random.uniform(key, (*shape, chain.n_joints), dtype=dtype)
+    lo, hi = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
+    return lo + (hi - lo) * u

@@ -1,0 +1,493 @@
+"""Kinematics: the Panda model, chains read from MJCF, the "dq" backend, damped solve, limits.
+
+References are independent of the code under test: MuJoCo's C functions (mj_kinematics, mj_comPos,
+mj_jac, mj_jacSite) in float64, Franka's modified-DH table evaluated in numpy, finite differences,
+and numpy.linalg. The "mjx" backend is tested in tests/test_kinematics_mjx.py.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest import TOL
+
+from dqjax import dq
+from dqjax.kinematics import (
+    BACKENDS,
+    Chain,
+    chain_from_mujoco,
+    clamp_to_limits,
+    clamp_velocity,
+    damped_solve,
+    forward_kinematics,
+    geometric_jacobian,
+    geometric_to_spatial,
+    kinematics,
+    limit_violations,
+    panda,
+    panda_mjcf_path,
+    sample_configurations,
+    spatial_jacobian,
+    spatial_to_geometric,
+    velocity_violations,
+)
+
+READY = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+# math.md §9, typed in independently of the MJCF file.
+DH_A = [0, 0, 0, 0.0825, -0.0825, 0, 0.088]
+DH_D = [0.333, 0, 0.316, 0, 0.384, 0, 0]
+DH_ALPHA = [0, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2]
+LOWER = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973]
+UPPER = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]
+VMAX = [2.175] * 4 + [2.61] * 3
+
+
+def dh_fk(q):
+    """Craig's modified DH: T_{i-1,i} = Rx(α) Tx(a) Rz(θ) Tz(d); flange Tz(0.107). numpy float64."""
+
+    def rx(a):
+        c, s = np.cos(a), np.sin(a)
+        return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+    def rz(a):
+        c, s = np.cos(a), np.sin(a)
+        return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+    def tr(x, y, z):
+        T = np.eye(4)
+        T[:3, 3] = [x, y, z]
+        return T
+
+    T = np.eye(4)
+    for a, d, al, th in zip(DH_A, DH_D, DH_ALPHA, q, strict=True):
+        T = T @ rx(al) @ tr(a, 0, 0) @ rz(th) @ tr(0, 0, d)
+    return T @ tr(0, 0, 0.107)
+
+
+def mj_reference(chain, qs):
+    """Flange matrices (N, 4, 4), J_s (N, 6, n) and J_g (N, 6, n) from MuJoCo C, float64."""
+    m = chain.mj_model
+    d = mujoco.MjData(m)
+    n = chain.n_joints
+    Ts, Js, Jg = [], [], []
+    for q in np.asarray(qs, dtype=np.float64).reshape(-1, n):
+        d.qpos[:] = 0
+        d.qpos[list(chain.qpos_adr)] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        T = np.eye(4)
+        T[:3, :3] = d.site_xmat[chain.site_id].reshape(3, 3)
+        T[:3, 3] = d.site_xpos[chain.site_id]
+        jp_o, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp_o, jr, np.zeros(3), chain.body_id)
+        jp_f = np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp_f, None, chain.site_id)
+        cols = list(chain.dof_adr)
+        Ts.append(T)
+        Js.append(np.concatenate([jr[:, cols], jp_o[:, cols]]))
+        Jg.append(np.concatenate([jr[:, cols], jp_f[:, cols]]))
+    return np.array(Ts), np.array(Js), np.array(Jg)
+
+
+def assert_same_pose(q_a, T_b, tol):
+    """Dual quaternions q_a (..., 8) against homogeneous matrices T_b: position and rotation."""
+    T_a = np.asarray(dq.to_matrix(jnp.asarray(q_a, jnp.float64)))
+    np.testing.assert_allclose(T_a[..., :3, 3], T_b[..., :3, 3], atol=tol, rtol=0)
+    np.testing.assert_allclose(T_a[..., :3, :3], T_b[..., :3, :3], atol=tol, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return panda()
+
+
+@pytest.fixture(scope="module")
+def configs(chain):
+    """300 configurations: 250 within the limits, 50 anywhere in [-2π, 2π]."""
+    rng = np.random.default_rng(0)
+    inside = rng.uniform(chain.lower, chain.upper, size=(250, 7))
+    anywhere = rng.uniform(-2 * np.pi, 2 * np.pi, size=(50, 7))
+    return np.concatenate([inside, anywhere, READY[None], np.zeros((1, 7))])
+
+
+@pytest.fixture(scope="module")
+def reference(chain, configs):
+    return mj_reference(chain, configs)
+
+
+# --- the model ---------------------------------------------------------------------------------
+
+
+def test_panda_model_matches_published_parameters(chain):
+    m = mujoco.MjModel.from_xml_path(panda_mjcf_path())
+    assert m.nq == m.nv == m.njnt == 7
+    assert chain.n_joints == 7
+    assert chain.joint_names == tuple(f"joint{i}" for i in range(1, 8))
+    np.testing.assert_array_equal(chain.lower, LOWER)
+    np.testing.assert_array_equal(chain.upper, UPPER)
+    np.testing.assert_array_equal(chain.velocity_limit, VMAX)
+    assert chain is panda()  # cached
+
+
+def test_panda_mjcf_equals_dh_table(chain):
+    """MuJoCo C on the shipped MJCF against the DH table in numpy, at random configurations."""
+    rng = np.random.default_rng(1)
+    qs = np.concatenate([rng.uniform(-np.pi, np.pi, (50, 7)), READY[None], np.zeros((1, 7))])
+    T_mj, _, _ = mj_reference(chain, qs)
+    T_dh = np.array([dh_fk(q) for q in qs])
+    np.testing.assert_allclose(T_mj, T_dh, atol=1e-14, rtol=0)
+
+
+def test_ready_pose(chain):
+    T = dh_fk(READY)
+    np.testing.assert_allclose(T[:3, 3], [0.30689, 0.0, 0.59028], atol=1e-5)
+    np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-12)  # pointing down
+    pose = forward_kinematics(chain, jnp.asarray(READY))
+    assert_same_pose(pose, T, 1e-12)
+
+
+def test_chain_screws_are_unit_lines(chain):
+    u, m = chain.screws[:, :3], chain.screws[:, 3:]
+    np.testing.assert_allclose(np.linalg.norm(u, axis=-1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(np.sum(u * m, axis=-1), 0.0, atol=1e-15)
+    # At q = 0 the DH frames give: joint 1 the base z axis, joint 2 the −y axis at height 0.333.
+    np.testing.assert_allclose(chain.screws[0], [0, 0, 1, 0, 0, 0], atol=1e-15)
+    p2 = np.array([0, 0, 0.333])
+    np.testing.assert_allclose(chain.screws[1], [0, 1, 0, *np.cross(p2, [0, 1, 0])], atol=1e-15)
+    assert_same_pose(chain.home, dh_fk(np.zeros(7)), 1e-15)
+    assert chain.home[0] >= 0
+
+
+def test_chain_is_a_pytree(chain):
+    leaves, treedef = jax.tree_util.tree_flatten(chain)
+    assert len(leaves) == 5
+    again = jax.tree_util.tree_unflatten(treedef, leaves)
+    assert isinstance(again, Chain) and again.mj_model is chain.mj_model
+    # jit with the chain as an argument (leaves traced) gives the same result as closing over it.
+    q = jnp.asarray(READY)
+    a = jax.jit(lambda c, q: forward_kinematics(c, q))(chain, q)
+    np.testing.assert_allclose(a, forward_kinematics(chain, q), atol=1e-15)
+
+
+# --- the dq backend against MuJoCo C -----------------------------------------------------------
+
+
+def test_forward_kinematics_vs_mujoco(chain, configs, reference, dtype):
+    q = jnp.asarray(configs, dtype)
+    pose = jax.jit(lambda q: forward_kinematics(chain, q))(q)
+    assert pose.dtype == q.dtype and pose.shape == (len(configs), 8)
+    assert_same_pose(pose, reference[0], TOL[dtype])
+    np.testing.assert_allclose(
+        np.linalg.norm(np.asarray(pose[:, :4], np.float64), axis=-1), 1.0, atol=TOL[dtype]
+    )
+
+
+def test_jacobians_vs_mujoco(chain, configs, reference, dtype):
+    q = jnp.asarray(configs, dtype)
+    J_s = jax.jit(lambda q: spatial_jacobian(chain, q))(q)
+    J_g = jax.jit(lambda q: geometric_jacobian(chain, q))(q)
+    assert J_s.dtype == q.dtype and J_s.shape == (len(configs), 6, 7)
+    np.testing.assert_allclose(J_s, reference[1], atol=TOL[dtype], rtol=0)
+    np.testing.assert_allclose(J_g, reference[2], atol=TOL[dtype], rtol=0)
+
+
+def test_kinematics_one_pass_equals_separate(chain, configs, dtype):
+    q = jnp.asarray(configs[:20], dtype)
+    pose, J_s = kinematics(chain, q)
+    np.testing.assert_allclose(pose, forward_kinematics(chain, q), atol=TOL[dtype], rtol=0)
+    np.testing.assert_allclose(J_s, spatial_jacobian(chain, q), atol=TOL[dtype], rtol=0)
+    J_g = spatial_to_geometric(J_s, dq.translation(pose))
+    np.testing.assert_allclose(J_g, geometric_jacobian(chain, q), atol=TOL[dtype], rtol=0)
+
+
+def test_spatial_jacobian_vs_finite_differences(chain, configs):
+    """ξ = J_s q̇ against the twist 2 q̂̇ ∘ q̂* of central differences of the FK, float64."""
+    rng = np.random.default_rng(2)
+    q = jnp.asarray(configs[:40])
+    q_dot = jnp.asarray(rng.normal(size=q.shape))
+    h = 1e-6
+    q_hat_dot = forward_kinematics(chain, q + h * q_dot) - forward_kinematics(chain, q - h * q_dot)
+    q_hat_dot = q_hat_dot / (2 * h)
+    xi_fd = dq.spatial_twist(forward_kinematics(chain, q), q_hat_dot)
+    xi = jnp.einsum("...ij,...j->...i", spatial_jacobian(chain, q), q_dot)
+    np.testing.assert_allclose(xi, xi_fd, atol=1e-8, rtol=0)
+    # the flange velocity is the geometric Jacobian's: finite differences of the position
+    p_fd = (
+        dq.translation(forward_kinematics(chain, q + h * q_dot))
+        - dq.translation(forward_kinematics(chain, q - h * q_dot))
+    ) / (2 * h)
+    v = jnp.einsum("...ij,...j->...i", geometric_jacobian(chain, q), q_dot)
+    np.testing.assert_allclose(v[..., 3:], p_fd, atol=1e-8, rtol=0)
+
+
+def test_spatial_geometric_relation(chain, configs):
+    """J_s = [[I, 0], [[p]×, I]] J_g with an explicit 6×6 matrix; and the two converters invert."""
+    q = jnp.asarray(configs[:30])
+    pose, J_s = kinematics(chain, q)
+    J_g = geometric_jacobian(chain, q)
+    p = np.asarray(dq.translation(pose))
+    for k in range(len(p)):
+        px = np.array([[0, -p[k, 2], p[k, 1]], [p[k, 2], 0, -p[k, 0]], [-p[k, 1], p[k, 0], 0]])
+        M = np.block([[np.eye(3), np.zeros((3, 3))], [px, np.eye(3)]])
+        np.testing.assert_allclose(J_s[k], M @ np.asarray(J_g[k]), atol=1e-14)
+    np.testing.assert_allclose(geometric_to_spatial(J_g, p), J_s, atol=1e-14)
+
+
+def test_float32_accuracy_vs_float64(chain):
+    """Positions to 1e-5 m in float32, far from the origin too (the GPU requirement, math.md §9)."""
+    q64 = sample_configurations(chain, jax.random.PRNGKey(3), (2000,), dtype=jnp.float64)
+    q32 = q64.astype(jnp.float32)
+    p64 = dq.translation(forward_kinematics(chain, q32.astype(jnp.float64)))
+    p32 = dq.translation(forward_kinematics(chain, q32))
+    assert float(jnp.max(jnp.abs(p32.astype(jnp.float64) - p64))) < 1e-5
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (3, 1, 2)])
+def test_batch_shapes_and_vmap(chain, shape, dtype):
+    rng = np.random.default_rng(4)
+    q = jnp.asarray(rng.uniform(-2, 2, size=(*shape, 7)), dtype)
+    pose, J_s = kinematics(chain, q)
+    J_g = geometric_jacobian(chain, q)
+    assert pose.shape == (*shape, 8) and J_s.shape == J_g.shape == (*shape, 6, 7)
+    assert pose.dtype == J_s.dtype == J_g.dtype == q.dtype
+    flat = q.reshape(-1, 7)
+    vp, vJ = jax.vmap(lambda x: kinematics(chain, x))(flat)
+    np.testing.assert_allclose(pose.reshape(-1, 8), vp, atol=TOL[dtype], rtol=0)
+    np.testing.assert_allclose(J_s.reshape(-1, 6, 7), vJ, atol=TOL[dtype], rtol=0)
+    T_ref, Js_ref, _ = mj_reference(chain, np.asarray(q, np.float64))
+    assert_same_pose(pose.reshape(-1, 8), T_ref, TOL[dtype])
+    np.testing.assert_allclose(J_s.reshape(-1, 6, 7), Js_ref, atol=TOL[dtype], rtol=0)
+
+
+def test_grad_through_kinematics(chain, dtype):
+    """Gradients finite (also at the stretched arm q = 0) and equal to the Jacobian."""
+    q = jnp.zeros(7, dtype)
+    grad_p = jax.jacobian(lambda q: dq.translation(forward_kinematics(chain, q)))(q)
+    assert bool(jnp.all(jnp.isfinite(grad_p)))
+    np.testing.assert_allclose(grad_p, geometric_jacobian(chain, q)[3:], atol=TOL[dtype])
+    # grad of a loss through FK, the Jacobian and the damped solve at a singular configuration
+    xi = jnp.asarray([0.1, -0.2, 0.3, 0.05, 0.02, -0.01], dtype)
+
+    def loss(q):
+        pose, J = kinematics(chain, q)
+        return jnp.sum(damped_solve(J, xi) ** 2) + jnp.sum(pose**2)
+
+    g = jax.grad(loss)(q)
+    assert g.dtype == q.dtype and bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_custom_mjcf_chain_with_offsets_ref_and_fixed_bodies():
+    """A generic chain: tilted axes, a joint off its body origin, a `ref`, jointless bodies."""
+    xml = """
+    <mujoco>
+      <compiler angle="radian"/>
+      <worldbody>
+        <body name="base" pos="0.1 -0.2 0.3" euler="0.3 0.2 0.1">
+          <geom size="0.05"/>
+          <body name="l1" pos="0 0 0.2" quat="0.9 0.1 0.3 0.2">
+            <joint name="a" axis="1 1 0" pos="0.05 0 0" ref="0.4" range="-2 2"/>
+            <geom size="0.05"/>
+            <body name="fixed" pos="0.3 0 0" euler="0 0.5 0">
+              <geom size="0.03"/>
+              <body name="l2" pos="0 0.1 0.2">
+                <joint name="b" axis="0 0.2 1"/>
+                <geom size="0.05"/>
+                <site name="tip" pos="0.1 0.2 0.3" euler="0.4 -0.3 0.2"/>
+              </body>
+            </body>
+          </body>
+        </body>
+        <body name="camera_mount" pos="1 1 1"><geom size="0.1"/></body>
+      </worldbody>
+    </mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    chain = chain_from_mujoco(model, site="tip", velocity_limit=None)
+    assert chain.n_joints == 2 and chain.joint_names == ("a", "b")
+    np.testing.assert_array_equal(chain.velocity_limit, [np.inf, np.inf])
+    np.testing.assert_array_equal(chain.lower, [-2, -np.inf])
+    rng = np.random.default_rng(5)
+    qs = rng.uniform(-3, 3, size=(40, 2))
+    T_ref, Js_ref, Jg_ref = mj_reference(chain, qs)
+    pose, J_s = kinematics(chain, jnp.asarray(qs))
+    assert_same_pose(pose, T_ref, 1e-12)
+    np.testing.assert_allclose(J_s, Js_ref, atol=1e-12)
+    np.testing.assert_allclose(geometric_jacobian(chain, jnp.asarray(qs)), Jg_ref, atol=1e-12)
+
+
+# --- damped solve -------------------------------------------------------------------------------
+
+
+def numpy_damped(J, xi, z):
+    J = np.asarray(J, np.float64)
+    A = J @ np.swapaxes(J, -1, -2) + z * np.eye(6)
+    return np.einsum(
+        "...ji,...j->...i", J, np.linalg.solve(A, np.asarray(xi, np.float64)[..., None])[..., 0]
+    )
+
+
+@pytest.mark.parametrize("z", [1e-3, 0.5])
+def test_damped_solve_vs_numpy(dtype, z):
+    rng = np.random.default_rng(6)
+    J = rng.normal(size=(200, 6, 7))
+    xi = rng.normal(size=(200, 6))
+    out = damped_solve(jnp.asarray(J, dtype), jnp.asarray(xi, dtype), z)
+    J = np.asarray(jnp.asarray(J, dtype), np.float64)  # the rounded inputs, solved in float64
+    xi = np.asarray(jnp.asarray(xi, dtype), np.float64)
+    ref = numpy_damped(J, xi, z)
+    assert out.dtype == jnp.dtype(dtype) and out.shape == (200, 7)
+    # backward-stable bound: a few ulps times the condition number of J Jᵀ + z I
+    cond = np.linalg.cond(J @ np.swapaxes(J, -1, -2) + z * np.eye(6))
+    bound = 50 * np.finfo(dtype).eps * cond * np.max(np.abs(ref), axis=-1)
+    err = np.max(np.abs(np.asarray(out, np.float64) - ref), axis=-1)
+    assert np.all(err <= bound), np.max(err / bound)
+
+
+def test_damped_solve_default_and_small_damping(chain):
+    """Default z = 1e-3; at a well-conditioned J, z → 0 gives the exact pseudo-inverse solution."""
+    q = jnp.asarray(READY)
+    J = spatial_jacobian(chain, q)
+    xi = jnp.asarray([0.1, 0.2, -0.1, 0.3, -0.2, 0.1])
+    np.testing.assert_allclose(damped_solve(J, xi), numpy_damped(J, xi, 1e-3), atol=1e-12)
+    exact = np.linalg.pinv(np.asarray(J)) @ np.asarray(xi)
+    np.testing.assert_allclose(damped_solve(J, xi, 1e-12), exact, atol=1e-8)
+    np.testing.assert_allclose(J @ damped_solve(J, xi, 1e-12), xi, atol=1e-9)
+
+
+def test_damped_solve_broadcasting_and_damping_leaf():
+    rng = np.random.default_rng(7)
+    J = jnp.asarray(rng.normal(size=(4, 1, 6, 7)))
+    xi = jnp.asarray(rng.normal(size=(3, 6)))
+    z = jnp.asarray([1e-3, 1e-2, 1e-1])
+    out = damped_solve(J, xi, z)
+    assert out.shape == (4, 3, 7)
+    ref = numpy_damped(
+        np.broadcast_to(J, (4, 3, 6, 7)),
+        np.broadcast_to(xi, (4, 3, 6)),
+        np.asarray(z)[:, None, None],
+    )
+    np.testing.assert_allclose(out, ref, atol=1e-10)
+    # d q̇ / d z through the solve equals central differences
+    f = lambda z: damped_solve(J[0, 0], xi[0], z)
+    g = jax.jacobian(f)(0.01)
+    fd = (f(0.01 + 1e-6) - f(0.01 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+
+
+def test_damped_solve_stays_finite_at_singular_configuration(chain, dtype):
+    """The stretched arm (q = 0: joints 1, 3, 5, 7 on one line) is rank deficient."""
+    q = jnp.zeros(7, dtype)
+    J = spatial_jacobian(chain, q)
+    assert np.linalg.matrix_rank(np.asarray(J, np.float64), tol=1e-6) < 6
+    xi = jnp.asarray([0.3, -0.2, 0.1, 0.2, 0.1, -0.3], dtype)
+    out = damped_solve(J, xi)
+    assert bool(jnp.all(jnp.isfinite(out)))
+    ref = numpy_damped(np.asarray(J, np.float64), np.asarray(xi, np.float64), 1e-3)
+    tol = 1e-9 if dtype == "float64" else 2e-3 * np.max(np.abs(ref))
+    np.testing.assert_allclose(out, ref, atol=tol)
+    g = jax.grad(lambda xi: jnp.sum(damped_solve(J, xi) ** 2))(xi)
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_damped_solve_bad_shapes():
+    with pytest.raises(ValueError, match="J must have shape"):
+        damped_solve(jnp.zeros((5, 7)), jnp.zeros(6))
+    with pytest.raises(ValueError, match="xi must have shape"):
+        damped_solve(jnp.zeros((6, 7)), jnp.zeros(5))
+    with pytest.raises(ValueError, match="broadcast"):
+        damped_solve(jnp.zeros((2, 6, 7)), jnp.zeros((3, 6)))
+
+
+# --- limits and sampling ------------------------------------------------------------------------
+
+
+def test_limit_helpers(chain, dtype):
+    q = jnp.asarray([[-3.0, 0.0, 2.9, -0.05, 0.0, -0.02, 2.8973]], dtype)
+    viol = limit_violations(chain, q)
+    np.testing.assert_array_equal(viol, [[True, False, True, True, False, True, False]])
+    c = clamp_to_limits(chain, q)
+    assert c.dtype == q.dtype
+    np.testing.assert_allclose(
+        c,
+        np.clip(np.asarray(q), np.float32(LOWER) if dtype == "float32" else LOWER, UPPER),
+        atol=1e-7,
+    )
+    assert not bool(jnp.any(limit_violations(chain, c)))
+    qd = jnp.asarray([2.2, -2.1, 0.0, -2.2, 2.6, -2.62, 3.0], dtype)
+    np.testing.assert_array_equal(
+        velocity_violations(chain, qd), [True, False, False, True, False, True, True]
+    )
+    np.testing.assert_allclose(
+        clamp_velocity(chain, qd),
+        np.clip(np.asarray(qd, np.float64), -np.array(VMAX), VMAX),
+        atol=1e-6,
+    )
+    with pytest.raises(ValueError, match=r"q must have shape \(\.\.\., 7\)"):
+        limit_violations(chain, jnp.zeros(6))
+    with pytest.raises(TypeError, match="Chain"):
+        clamp_to_limits("panda", jnp.zeros(7))
+
+
+def test_sample_configurations(chain, dtype):
+    key = jax.random.PRNGKey(42)
+    q = sample_configurations(chain, key, (500, 2), margin=0.1, dtype=dtype)
+    assert q.shape == (500, 2, 7) and q.dtype == jnp.dtype(dtype)
+    np.testing.assert_array_equal(q, sample_configurations(chain, key, (500, 2), 0.1, dtype))
+    other = sample_configurations(chain, jax.random.PRNGKey(43), (500, 2), 0.1, dtype)
+    assert not np.allclose(q, other)
+    qn = np.asarray(q, np.float64)
+    assert np.all(qn >= np.asarray(LOWER) + 0.1 - 1e-6) and np.all(
+        qn <= np.asarray(UPPER) - 0.1 + 1e-6
+    )
+    # spread over the whole allowed interval (uniform): min and max near the bounds
+    span = np.asarray(UPPER) - np.asarray(LOWER) - 0.2
+    assert np.all(qn.reshape(-1, 7).max(0) - qn.reshape(-1, 7).min(0) > 0.95 * span)
+    assert sample_configurations(chain, key, (), dtype=dtype).shape == (7,)
+    with pytest.raises(ValueError, match="margin"):
+        sample_configurations(chain, key, (3,), margin=1.6)  # joint 4 spans 3.0 rad
+    with pytest.raises(ValueError, match="margin"):
+        sample_configurations(chain, key, (3,), margin=-0.1)
+
+
+# --- errors -------------------------------------------------------------------------------------
+
+
+def test_unknown_backend_and_bad_q(chain):
+    for f in (forward_kinematics, spatial_jacobian, geometric_jacobian, kinematics):
+        with pytest.raises(ValueError, match="valid backends") as e:
+            f(chain, jnp.zeros(7), backend="pinocchio")
+        for name in BACKENDS:
+            assert name in str(e.value)
+        with pytest.raises(ValueError, match=r"q must have shape \(\.\.\., 7\)"):
+            f(chain, jnp.zeros((3, 6)))
+        with pytest.raises(TypeError, match="Chain"):
+            f(np.zeros(7), jnp.zeros(7))
+
+
+@pytest.mark.parametrize(
+    "body, match",
+    [
+        ('<body><freejoint/><geom size="0.1"/><site name="flange"/></body>', "FREE"),
+        ('<body><joint type="slide"/><geom size="0.1"/><site name="flange"/></body>', "SLIDE"),
+        ('<body><joint type="ball"/><geom size="0.1"/><site name="flange"/></body>', "BALL"),
+        (
+            '<body><joint name="j1"/><geom size="0.1"/><site name="flange"/></body>'
+            '<body pos="1 0 0"><joint name="j2"/><geom size="0.1"/></body>',
+            "branch",
+        ),
+        ('<body><geom size="0.1"/><site name="flange"/></body>', "no hinge joint"),
+        ('<body><joint/><geom size="0.1"/><site name="tip"/></body>', "site 'flange' is not"),
+    ],
+)
+def test_bad_models_raise(body, match):
+    model = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{body}</worldbody></mujoco>")
+    with pytest.raises(ValueError, match=match):
+        chain_from_mujoco(model, site="flange")
+
+
+def test_bad_model_arguments():
+    with pytest.raises(TypeError, match="MjModel"):
+        chain_from_mujoco(panda_mjcf_path())
+    model = mujoco.MjModel.from_xml_path(panda_mjcf_path())
+    with pytest.raises(ValueError, match="velocity_limit"):
+        chain_from_mujoco(model, velocity_limit=np.ones(6))
