@@ -11,7 +11,7 @@ configuration, ``Ŝ_i' = P_{i-1} ∘ Ŝ_i ∘ P_{i-1}*`` with ``P_{i-1} = E_1 �
 ``(ω, v_O)`` with ``ξ = J_s q̇``.
 
 Layout for speed: inside the kernel every quaternion is a tuple of four arrays of the batch shape
-(structure of arrays), the joints are an unrolled Python loop, sin/cos is evaluated once per
+(structure of arrays, batch last), the joints are a ``lax.scan``, sin/cos is evaluated once per
 joint, and every product is element-wise (no small matmuls, so no TF32 on GPU). The products that
 the pose update needs (``P_r ∘ u`` and ``P_r ∘ m + P_s ∘ u``) are reused for the Jacobian column:
 
@@ -67,55 +67,70 @@ def _qmul_conj_vec(p, q):
     )
 
 
+def _step(pr, ps, u, m, c, s, want_jac: bool):
+    """One joint: ``P ← P ∘ E_i`` and optionally the column ``P ∘ Ŝ_i ∘ P*`` (tuples of arrays)."""
+    a = _qmul_pure(pr, u)  # P_r ∘ u
+    b = tuple(  # P_r ∘ m + P_s ∘ u
+        x + y for x, y in zip(_qmul_pure(pr, m), _qmul_pure(ps, u), strict=True)
+    )
+    col = None
+    if want_jac:
+        w = _qmul_conj_vec(a, pr)
+        v1 = _qmul_conj_vec(b, pr)
+        v2 = _qmul_conj_vec(a, ps)
+        col = (*w, *(x + y for x, y in zip(v1, v2, strict=True)))
+    # E_i = (c, s u) + ε(0, s m):  P_r ∘ E_r = c P_r + s a,  P_r ∘ E_s + P_s ∘ E_r = c P_s + s b.
+    pr = tuple(c * x + s * y for x, y in zip(pr, a, strict=True))
+    ps = tuple(c * x + s * y for x, y in zip(ps, b, strict=True))
+    return pr, ps, col
+
+
 @functools.partial(jax.jit, static_argnames=("want_pose", "want_jac"))
 def _kernel(screws: Array, home: Array, q: Array, want_pose: bool, want_jac: bool):
-    """Pose ``(..., 8)`` and/or spatial Jacobian ``(..., 6, n)`` from joint angles ``(..., n)``."""
-    n = q.shape[-1]
+    """Pose ``(..., 8)`` and/or spatial Jacobian ``(..., 6, n)`` from joint angles ``(..., n)``.
+
+    A ``lax.scan`` over joints 2..n carries ``P`` as an ``(8, ...)`` array: each step is one
+    small fusion, whereas an unrolled loop lets XLA's CPU fusions recompute the whole product
+    (and every sin/cos) once per output element, several times slower and slower to compile.
+    """
     dtype = q.dtype
     screws = jnp.asarray(screws, dtype=dtype)
     home = jnp.asarray(home, dtype=dtype)
-    half = 0.5 * jnp.moveaxis(q, -1, 0)  # (n, ...)
+    half = 0.5 * jnp.moveaxis(q, -1, 0)  # (n, ...): structure of arrays, batch last
     cos_h, sin_h = jnp.cos(half), jnp.sin(half)
     batch = q.shape[:-1]
     zero = jnp.zeros(batch, dtype)
-    one = jnp.ones(batch, dtype)
 
-    pr = (one, zero, zero, zero)
-    ps = (zero, zero, zero, zero)
-    cols = []
-    for i in range(n):
-        u = (screws[i, 0], screws[i, 1], screws[i, 2])
-        m = (screws[i, 3], screws[i, 4], screws[i, 5])
-        if i == 0:
-            # P_0 = identity: the first column is the screw itself, the first factor is E_1.
-            if want_jac:
-                cols.append(tuple(jnp.broadcast_to(screws[0, k], batch) for k in range(6)))
-            c, s = cos_h[0], sin_h[0]
-            pr = (c, s * u[0], s * u[1], s * u[2])
-            ps = (zero, s * m[0], s * m[1], s * m[2])
-            continue
-        a = _qmul_pure(pr, u)  # P_r ∘ u
-        # P_r ∘ m + P_s ∘ u
-        b = tuple(x + y for x, y in zip(_qmul_pure(pr, m), _qmul_pure(ps, u), strict=True))
-        if want_jac:
-            w = _qmul_conj_vec(a, pr)
-            v1 = _qmul_conj_vec(b, pr)
-            v2 = _qmul_conj_vec(a, ps)
-            cols.append((*w, *(x + y for x, y in zip(v1, v2, strict=True))))
-        if i < n - 1 or want_pose:
-            c, s = cos_h[i], sin_h[i]
-            pr = tuple(c * x + s * y for x, y in zip(pr, a, strict=True))
-            ps = tuple(c * x + s * y for x, y in zip(ps, b, strict=True))
+    # P_1 = E_1 (the product starts at the identity).
+    c, s = cos_h[0], sin_h[0]
+    u, m = screws[0, :3], screws[0, 3:]
+    P = jnp.stack([c, s * u[0], s * u[1], s * u[2], zero, s * m[0], s * m[1], s * m[2]])
+
+    def body(P, x):
+        c, s, S = x
+        pr = tuple(P[k] for k in range(4))
+        ps = tuple(P[k] for k in range(4, 8))
+        u = tuple(S[k] for k in range(3))
+        m = tuple(S[k] for k in range(3, 6))
+        pr, ps, col = _step(pr, ps, u, m, c, s, want_jac)
+        return jnp.stack([*pr, *ps]), (jnp.stack(col) if want_jac else None)
+
+    P, cols = jax.lax.scan(body, P, (cos_h[1:], sin_h[1:], screws[1:]))
 
     out_pose = out_jac = None
     if want_pose:
+        pr = tuple(P[k] for k in range(4))
+        ps = tuple(P[k] for k in range(4, 8))
         hr = tuple(home[k] for k in range(4))
         hs = tuple(home[k] for k in range(4, 8))
         rr = _qmul(pr, hr)
         rs = tuple(x + y for x, y in zip(_qmul(pr, hs), _qmul(ps, hr), strict=True))
         out_pose = jnp.stack([*rr, *rs], axis=-1)
     if want_jac:
-        out_jac = jnp.stack([jnp.stack([col[k] for col in cols], axis=-1) for k in range(6)], -2)
+        # Column 1 is Ŝ_1 itself (P_0 = identity).
+        col0 = jnp.broadcast_to(screws[0].reshape((1, 6) + (1,) * len(batch)), (1, 6, *batch))
+        cols = jnp.concatenate([col0, cols], axis=0)  # (n, 6, ...)
+        out_jac = jnp.moveaxis(cols, (0, 1), (-1, -2))
     return out_pose, out_jac
 
 
