@@ -40,11 +40,15 @@ __all__ = [
 DEFAULT_CONTROLLERS = ("proportional", "bounded", "bounded_ratio", "sjoberg", "cosine", "decoupled")
 # Gain names understood by the controllers (math.md §5): k_r, k_t (proportional, bounded,
 # decoupled), k (Controller 1 and the cosine law), theta_mu [rad/s], d_mu [m/s] (bounds).
-GAIN_NAMES = ("k_r", "k_t", "k", "theta_mu", "d_mu")
+# ``k_all`` is a shorthand grid entry: one value for k_r, k_t and k together (the paper's single
+# "gain"); when it is in the grid it overrides k_r, k_t and k.
+CONTROLLER_GAIN_NAMES = ("k_r", "k_t", "k", "theta_mu", "d_mu")
+GAIN_NAMES = (*CONTROLLER_GAIN_NAMES, "k_all")
+TIED_GAINS = ("k_r", "k_t", "k")
 DEFAULT_GAINS: dict[str, tuple[float, ...]] = {
-    "k_r": (1.0,),
-    "k_t": (1.0,),
-    "k": (1.0,),
+    "k_r": (2.0,),
+    "k_t": (2.0,),
+    "k": (2.0,),
     "theta_mu": (0.5,),
     "d_mu": (0.1,),
 }
@@ -108,7 +112,7 @@ class SweepConfig:
     angle_range: tuple[float, float] = (0.1, 1.5)
     translation_range: tuple[float, float] = (0.0, 0.1)
     axis_offset: float = 0.1
-    duration: float = 6.0
+    duration: float = 5.0
     dt: float = 1.0 / 970.0
     pos_tol: float = 1e-3
     rot_tol: float = 1e-3
@@ -312,4 +316,6 @@ def gain_settings(cfg: SweepConfig) -> list[dict[str, float]]:
 def setting_label(gains: Mapping[str, float], names: Sequence[str] | None = None) -> str:
     """A short label of a gain setting, e.g. ``"k_r=1 k_t=1"`` (only ``names`` if given)."""
     keys = list(gains) if names is None else [n for n in names if n in gains]
+    if "k_all" in gains:  # a tied grid: k_r, k_t, k all equal k_all
+        keys = ["k_all"] + [k for k in keys if k not in TIED_GAINS and k != "k_all"]
     return " ".join(f"{k}={gains[k]:g}" for k in keys)

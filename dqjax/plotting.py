@@ -104,7 +104,12 @@ def _cdf_figure(table, panels, path, title):
         if log:
             ax.set_xscale("log")
         ax.grid(alpha=0.3)
-    axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    if axes[0, -1].get_legend_handles_labels()[0]:
+        axes[0, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    else:
+        axes[0, -1].text(
+            0.5, 0.5, "no trial reached the tolerance", ha="center", transform=axes[0, -1].transAxes
+        )
     fig.suptitle(title)
     return savefig(fig, path)
 

@@ -95,12 +95,23 @@ def controller_settings(cfg: SweepConfig) -> list[tuple[str, dict[str, float]]]:
     from dqjax.controllers import get_controller  # noqa: PLC0415
 
     out = []
+    tied = "k_all" in cfg.gains
     for name in cfg.controllers:
         ctrl = get_controller(name)
-        grid = {k: v for k, v in cfg.gains.items() if k in ctrl.gain_names}
+        uses = set(ctrl.gain_names)
+        grid = {
+            k: v
+            for k, v in cfg.gains.items()
+            if (k in uses and not (tied and k in _config.TIED_GAINS))
+            or (k == "k_all" and uses & set(_config.TIED_GAINS))
+        }
         sub = dataclasses.replace(cfg, gains=grid)
         for gains in _config.gain_settings(sub):
             full = {k: float(ctrl.default_gains[k]) for k in ctrl.gain_names}
+            if "k_all" in gains:
+                value = gains.pop("k_all")
+                full.update({k: value for k in _config.TIED_GAINS if k in uses})
+                full["k_all"] = value  # recorded in the table; not passed to the controller
             full.update(gains)
             out.append((name, full))
     return out
@@ -228,9 +239,15 @@ def summarize_table(table: pd.DataFrame) -> pd.DataFrame:
     of ``SUMMARY_METRICS`` present: ``<metric>_median``, ``<metric>_lo``, ``<metric>_hi`` (95 %
     interval of the median, order statistics), ``<metric>_q25``, ``<metric>_q75``. The
     ``t_converge`` statistics count converged trials only; diverged trials are left out of every
-    metric (and counted as failures in the success rate).
+    metric (and counted as failures in the success rate). Rows with ``valid == False`` (goals the
+    trial sampler flagged as unreachable) are left out of the summary altogether.
     """
     keys = [k for k in ("controller", "setting", "plant") if k in table.columns]
+    n_invalid = 0
+    if "valid" in table.columns:  # goals the sampler could not make reachable: not counted
+        valid = table["valid"].to_numpy(bool)
+        n_invalid = int((~valid).sum())
+        table = table[valid]
     rows = []
     for group, sub in table.groupby(keys, sort=False):
         group = group if isinstance(group, tuple) else (group,)
@@ -240,6 +257,8 @@ def summarize_table(table: pd.DataFrame) -> pd.DataFrame:
         ok = conv & ~div
         row["n"] = len(sub)
         row["n_diverged"] = int(div.sum())
+        if n_invalid:
+            row["n_invalid_goals_excluded"] = n_invalid
         row["success_rate"] = float(ok.mean())
         row["success_lo"], row["success_hi"] = _wilson(int(ok.sum()), len(sub))
         for metric in SUMMARY_METRICS:

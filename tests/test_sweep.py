@@ -282,3 +282,17 @@ def test_summary_handles_empty_groups():
     assert math.isnan(s["t_converge_median"])  # no converged trial
     text = sweep.format_summary(sweep.summarize_table(table))
     assert "a" in text and "0.0" in text
+
+
+def test_k_all_ties_the_gains_of_every_controller():
+    cfg = config.from_mapping(
+        {"controllers": ["proportional", "sjoberg", "bounded"], "gains": {"k_all": [0.5, 2]}}
+    )
+    settings = sweep.controller_settings(cfg)
+    assert len(settings) == 6
+    for name, g in settings:
+        tied = [g[k] for k in ("k_r", "k_t", "k") if k in g]
+        assert tied and all(v == g["k_all"] for v in tied)
+        if name == "bounded":  # bounds are not tied to the gain
+            assert g["theta_mu"] == config.DEFAULT_GAINS["theta_mu"][0]
+    assert config.setting_label(settings[0][1]) == "k_all=0.5"

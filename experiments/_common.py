@@ -1,0 +1,182 @@
+"""Shared code of the paper experiments: arguments, recorded rollouts, reference paths, output.
+
+Every experiment module has ``main(argv) -> dict`` and accepts ``--out DIR`` (default
+``runs/<name>``), ``--quick`` (tiny sizes, for the tests) and ``--no-progress``. Run one with
+``python -m experiments.<name>`` from the repository root, or all with ``dqjax figures``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from dqjax import dq, metrics
+from dqjax.rollout import rollout
+
+__all__ = [
+    "parse_args",
+    "Recorded",
+    "record",
+    "screw_path",
+    "line_path",
+    "write_json",
+    "write_csv",
+    "scalar_metrics",
+]
+
+DT = 1.0 / 970.0  # the paper's control period [s]
+
+
+def parse_args(name: str, argv: Sequence[str] | None, description: str, extra=None):
+    """Parse the common experiment options (``--out``, ``--quick``, ``--no-progress``)."""
+    parser = argparse.ArgumentParser(prog=f"experiments.{name}", description=description)
+    parser.add_argument("--out", default=f"runs/{name}", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    if extra is not None:
+        extra(parser)
+    args = parser.parse_args(argv)
+    args.out = Path(args.out)
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
+def enable_x64() -> None:
+    """The trajectory experiments run in float64 (a handful of trials; accuracy over speed)."""
+    jax.config.update("jax_enable_x64", True)
+
+
+@dataclass
+class Recorded:
+    """A recorded rollout as numpy arrays (batch axes first).
+
+    ``t (T,)`` s, ``q (..., T, n)`` rad, ``pose (..., T, 8)``, ``p (..., T, 3)`` m,
+    ``pos_err``/``rot_err``/``error_norm (..., T)`` (m, rad, ‖2 ln q̂_e‖) to the final goal,
+    ``metrics`` the rollout's per-trial metrics.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    pose: np.ndarray
+    p: np.ndarray
+    pos_err: np.ndarray
+    rot_err: np.ndarray
+    error_norm: np.ndarray
+    metrics: dict[str, np.ndarray]
+
+
+def record(
+    chain,
+    controller: str,
+    gains: Mapping[str, Any],
+    q0,
+    goal,
+    *,
+    duration: float,
+    samples: int = 400,
+    dt: float = DT,
+    plant: str = "ideal",
+    plant_options: Mapping[str, Any] | None = None,
+    **kwargs,
+) -> Recorded:
+    """Run :func:`dqjax.rollout` for ``duration`` seconds and record about ``samples`` points.
+
+    ``goal`` may be a goal sequence ``(..., K, 8)``; the errors are measured to its last goal.
+    """
+    steps = max(1, int(round(duration / dt)))
+    every = max(1, steps // samples)
+    steps = every * max(1, steps // every)
+    res = rollout(
+        chain,
+        controller,
+        dict(gains),
+        q0,
+        goal,
+        plant=plant,
+        plant_options=plant_options,
+        dt=dt,
+        steps=steps,
+        record_every=every,
+        **kwargs,
+    )
+    pose = jnp.asarray(res.pose)
+    goal = jnp.asarray(goal, pose.dtype)
+    final = goal[..., -1, :] if goal.ndim > jnp.asarray(q0).ndim else goal
+    err = metrics.pose_errors(pose, final[..., None, :])
+    return Recorded(
+        t=np.asarray(res.t),
+        q=np.asarray(res.q),
+        pose=np.asarray(pose),
+        p=np.asarray(dq.translation(pose)),
+        pos_err=np.asarray(err.pos),
+        rot_err=np.asarray(err.rot),
+        error_norm=np.asarray(err.screw),
+        metrics={k: np.asarray(v) for k, v in res.metrics.items()},
+    )
+
+
+def screw_path(pose0, goal, n: int = 200) -> np.ndarray:
+    """Flange positions ``(n, 3)`` along the ScLERP (screw motion) from ``pose0`` to ``goal``."""
+    tau = jnp.linspace(0.0, 1.0, n, dtype=jnp.asarray(pose0).dtype)
+    return np.asarray(dq.translation(dq.sclerp(jnp.asarray(pose0), jnp.asarray(goal), tau)))
+
+
+def line_path(pose0, goal, n: int = 2) -> np.ndarray:
+    """Flange positions ``(n, 3)`` on the straight segment from ``pose0`` to ``goal``."""
+    p0 = np.asarray(dq.translation(jnp.asarray(pose0)))
+    p1 = np.asarray(dq.translation(jnp.asarray(goal)))
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return (1 - s) * p0 + s * p1
+
+
+def screw_deviation_over_time(pose: np.ndarray, goal) -> np.ndarray:
+    """``‖p(t) − p_ref(t)‖`` of a recorded ``pose (T, 8)`` from its screw reference (math.md §7)."""
+    pose = jnp.asarray(pose)
+    goal = jnp.asarray(goal, pose.dtype)
+    err = metrics.pose_errors(pose, goal[None])
+    ref = metrics.screw_reference(pose[:1], goal[None])
+    return np.asarray(metrics.screw_deviation(ref, pose, err))
+
+
+def scalar_metrics(m: Mapping[str, np.ndarray], index=()) -> dict[str, float]:
+    """The metrics of one trial (``index`` into the batch) as plain floats/bools."""
+    out = {}
+    for k, v in m.items():
+        x = np.asarray(v)[index]
+        out[k] = bool(x) if x.dtype == bool else float(x)
+    return out
+
+
+def _jsonable(obj):
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(out: Path, name: str, obj) -> Path:
+    path = Path(out) / name
+    path.write_text(json.dumps(_jsonable(obj), indent=2) + "\n")
+    return path
+
+
+def write_csv(out: Path, name: str, frame: pd.DataFrame) -> Path:
+    path = Path(out) / name
+    frame.to_csv(path, index=False)
+    return path

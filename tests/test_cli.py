@@ -1,0 +1,168 @@
+"""The `dqjax` command line: a real tiny sweep, resume after a stop, and the one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from dqjax import cli, config, rollout
+
+# Every sweep here shares these settings, so the rollout compiles once per controller for the
+# whole module (the compiled function is cached in-process).
+TINY = [
+    "--trials", "5", "--chunk-size", "2", "--controllers", "proportional,decoupled",
+    "--goal", "configuration", "--duration", "0.1", "--no-progress", "--device", "cpu",
+]  # fmt: skip
+
+# The documented columns (docs/cli.md).
+TABLE_COLUMNS = {
+    "trial", "controller", "setting_index", "setting", "k_r", "k_t", "k", "theta_mu", "d_mu",
+    "k_all", "plant", "tau", "goal_sampler", "seed", "dt", "steps", "theta_0", "d_0", "dist_0",
+    "valid", "chunk", *rollout.METRIC_NAMES,
+}  # fmt: skip
+SUMMARY_COLUMNS = {
+    "controller", "setting", "plant", "n", "n_diverged", "success_rate", "success_lo",
+    "success_hi", "t_converge_median", "t_converge_lo", "t_converge_hi", "t_converge_q25",
+    "t_converge_q75", "rms_dev_screw_median", "rms_dev_line_median", "joint_travel_median",
+}  # fmt: skip
+FIGURES = {"convergence_time.png", "path_deviation.png", "joint_travel.png", "success_rate.png"}
+
+
+def run_cli(argv, capsys):
+    code = cli.main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    code = cli.main(["sweep", *TINY, "--out", str(out)])
+    assert code == 0
+    return out
+
+
+def test_sweep_writes_every_documented_file(full_run):
+    out = full_run
+    table = pd.read_parquet(out / "results.parquet")
+    assert TABLE_COLUMNS <= set(table.columns), TABLE_COLUMNS - set(table.columns)
+    assert len(table) == 5 * 2
+    assert set(table["controller"]) == {"proportional", "decoupled"}
+    assert (
+        table.groupby("controller")["trial"].apply(sorted).map(list).tolist()
+        == [list(range(5))] * 2
+    )
+    summary = pd.read_csv(out / "summary.csv")
+    assert SUMMARY_COLUMNS <= set(summary.columns)
+    assert summary["n"].tolist() == [5, 5]
+    assert {p.name for p in (out / "figures").glob("*.png")} == FIGURES
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["trials"] == 5 and stored["goal"] == "configuration"
+    assert stored["steps"] == round(0.1 * 970)
+    assert len(list((out / "chunks").glob("chunk-*.parquet"))) == 3
+    # the per-trial path metrics are finite and the joints moved
+    assert table["joint_travel"].gt(0).all()
+    assert table[["rms_dev_screw", "rms_dev_line"]].notna().all().all()
+
+
+def test_resume_after_a_stop_gives_the_same_table(full_run, tmp_path, capsys):
+    code, _, err = run_cli(["sweep", *TINY, "--out", str(tmp_path), "--stop-after-chunks", "1"],
+                           capsys)  # fmt: skip
+    assert code == 3 and "--resume" in err
+    assert not (tmp_path / "results.parquet").exists()
+    assert len(list((tmp_path / "chunks").glob("*.parquet"))) == 1
+    code, out, err = run_cli(["sweep", *TINY, "--out", str(tmp_path), "--resume"], capsys)
+    assert code == 0 and "resuming: 1 of 3 chunks" in err
+    assert "proportional" in out and "success" in out  # the summary table is printed
+    a = pd.read_parquet(full_run / "results.parquet")
+    b = pd.read_parquet(tmp_path / "results.parquet")
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_config_file_and_command_line_precedence(tmp_path, capsys):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text('trials = 99\nplant = "lag"\ntau = 0.05\n[gains]\nk_r = [0.5, 1]\n')
+    parser = cli.build_parser()
+    args = parser.parse_args(["sweep", "--config", str(cfg), "--trials", "3", "--gain", "k_t=4"])
+    resolved = cli._sweep_config(args)
+    assert resolved.trials == 3  # the command line wins
+    assert resolved.plant == "lag" and resolved.tau == 0.05  # from the file
+    assert resolved.gains["k_r"] == (0.5, 1.0) and resolved.gains["k_t"] == (4.0,)
+    args = parser.parse_args(["sweep", "--bounds", "0.3,0.05"])
+    resolved = cli._sweep_config(args)
+    assert resolved.gains["theta_mu"] == (0.3,) and resolved.gains["d_mu"] == (0.05,)
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["sweep", "--controllers", "pid"], ["unknown controller", "pid", "proportional"]),
+        (["sweep", "--gain", "k_r=-1"], ["k_r", "positive"]),
+        (["sweep", "--gain", "k_r"], ["NAME=V1,V2"]),
+        (["sweep", "--gain", "kp=1"], ["unknown gain", "kp"]),
+        (["sweep", "--trials", "0"], ["trials"]),
+        (["sweep", "--trials", "many"], ["--trials", "invalid int"]),
+        (["sweep", "--plant", "robot"], ["--plant", "ideal"]),
+        (["sweep", "--dt", "0"], ["dt"]),
+        (["sweep", "--angle-range", "1"], ["angle_range", "MIN,MAX"]),
+        (["sweep", "--config", "/nonexistent/x.toml"], ["does not exist"]),
+        (["sweep", "--out", "/proc/dqjax-no-such-place"], ["not writable"]),
+        (["sweep", "--bogus"], ["unrecognized arguments", "--bogus"]),
+        (["figures", "--only", "fig99"], ["unknown experiment", "fig99"]),
+        (["frobnicate"], ["invalid choice"]),
+    ],
+)
+def test_bad_arguments_give_one_line_errors(argv, words, capsys):
+    code, out, err = run_cli(argv, capsys)
+    assert code != 0
+    assert "Traceback" not in err and "Traceback" not in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dqjax: error:")
+    for w in words:
+        assert w in lines[0]
+
+
+def test_bad_config_key_in_file(tmp_path, capsys):
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({"trials": 3, "controler": ["proportional"]}))
+    code, _, err = run_cli(["sweep", "--config", str(cfg)], capsys)
+    assert code == 2 and "unknown config key" in err and "'controler'" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_resume_with_a_changed_config_is_refused(full_run, capsys):
+    code, _, err = run_cli(
+        ["sweep", *TINY, "--out", str(full_run), "--resume", "--seed", "7"], capsys
+    )
+    assert code == 2 and "differs from the stored one" in err and "seed" in err
+    code, _, err = run_cli(["sweep", *TINY, "--out", str(full_run)], capsys)
+    assert code == 2 and "already holds a sweep" in err
+
+
+def test_console_script_help_and_error():
+    """The installed entry point: --help works, a bad argument prints one line, no traceback."""
+    exe = [sys.executable, "-m", "dqjax.cli"]
+    res = subprocess.run([*exe, "sweep", "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0
+    for option in ("--controllers", "--gain", "--bounds", "--plant", "--tau", "--trials", "--goal",
+                   "--duration", "--dt", "--seed", "--device", "--chunk-size", "--out",
+                   "--config", "--resume"):  # fmt: skip
+        assert option in res.stdout
+    res = subprocess.run([*exe, "sweep", "--trials", "-3"], capture_output=True, text=True,
+                         timeout=120)  # fmt: skip
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "Traceback" not in res.stderr
+    assert "trials" in res.stderr
+
+
+def test_config_dataclass_matches_the_cli_options():
+    """Every setting of SweepConfig can be given on the command line."""
+    parser = cli.build_parser()
+    sweep_parser = parser._subparsers._group_actions[0].choices["sweep"]
+    dests = {a.dest for a in sweep_parser._actions}
+    assert set(config.FIELDS) - {"gains"} <= dests
