@@ -1,28 +1,48 @@
-"""The README's main job (for now): a ScLERP between two poses, printed as a table."""
+"""The README's main job (``make demo``): a default sweep of every controller, its table and figures.
+
+Runs ``dqjax sweep`` with 2,000 random screw goals × every registered controller (gains
+k_r = k_t = k = 2, bounds 0.5 rad/s and 0.1 m/s) for 4 s of simulated time at 970 Hz on the ideal
+plant, in float32 on the CPU; writes ``runs/demo/`` (results.parquet, summary.csv, config.json,
+figures/*.png) and prints the summary table. Same as::
+
+    dqjax sweep --trials 2000 --controllers all --gain k_all=2 --duration 4 \\
+        --chunk-size 1000 --device cpu --out runs/demo --overwrite
+
+Options: ``python -m dqjax.demo [--trials N] [--out DIR]``.
+"""
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-import numpy as np
+import argparse
+import sys
 
-from dqjax import dq, quat
+from dqjax import cli
 
 
-def main() -> None:
-    q0 = dq.from_translation_rotation(jnp.array([0.3, 0.0, 0.5]), quat.identity())
-    r1 = quat.from_axis_angle(jnp.array([0.0, 0.0, 1.0]), jnp.pi / 2)
-    q1 = dq.from_translation_rotation(jnp.array([0.5, 0.2, 0.4]), r1)
-    theta, d, l, m = dq.screw_parameters(dq.error(q1, q0))
-    print(f"screw from q0 to q1: theta={float(theta):.4f} rad, d={float(d):.4f} m,")
-    print(f"  axis l={np.round(np.asarray(l), 4)}, moment m={np.round(np.asarray(m), 4)}")
-    taus = jnp.linspace(0.0, 1.0, 6)
-    path = dq.sclerp(q0, q1, taus)
-    pos = np.asarray(dq.translation(path))
-    ang = np.asarray(2 * jnp.arctan2(jnp.linalg.norm(path[:, 1:4], axis=-1), path[:, 0]))
-    print(f"{'tau':>5} {'x [m]':>8} {'y [m]':>8} {'z [m]':>8} {'angle [rad]':>12}")
-    for tau, p, a in zip(np.asarray(taus), pos, ang, strict=True):
-        print(f"{tau:5.2f} {p[0]:8.4f} {p[1]:8.4f} {p[2]:8.4f} {a:12.4f}")
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m dqjax.demo", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--trials", type=int, default=2000, help="random trials (2000)")
+    parser.add_argument("--duration", type=float, default=4.0, help="seconds per trial (4)")
+    parser.add_argument("--out", default="runs/demo", help="output folder (runs/demo)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    sweep_argv = [
+        "sweep",
+        "--trials", str(args.trials),
+        "--controllers", "all",
+        "--gain", "k_all=2",
+        "--duration", str(args.duration),
+        "--chunk-size", str(min(1000, max(1, args.trials))),
+        "--device", "cpu",
+        "--out", args.out,
+        "--overwrite",
+    ]  # fmt: skip
+    if args.no_progress:
+        sweep_argv.append("--no-progress")
+    return cli.main(sweep_argv)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -44,6 +44,8 @@ __all__ = [
     "run_sweep",
     "controller_settings",
     "summarize_table",
+    "wilson_interval",
+    "median_ci",
     "format_summary",
     "chunk_path",
     "CONFIG_FILE",
@@ -209,7 +211,7 @@ def _safe_settings(cfg: SweepConfig) -> list[tuple[str, dict[str, float]]]:
 # Summary with confidence intervals
 
 
-def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion k/n (95 % by default)."""
     if n == 0:
         return (math.nan, math.nan)
@@ -220,7 +222,7 @@ def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def _median_ci(x: np.ndarray, z: float = 1.959964) -> tuple[float, float, float]:
+def median_ci(x: np.ndarray, z: float = 1.959964) -> tuple[float, float, float]:
     """Median and its distribution-free 95 % interval (order statistics, binomial ranks)."""
     x = np.sort(x[np.isfinite(x)])
     n = len(x)
@@ -260,13 +262,13 @@ def summarize_table(table: pd.DataFrame) -> pd.DataFrame:
         if n_invalid:
             row["n_invalid_goals_excluded"] = n_invalid
         row["success_rate"] = float(ok.mean())
-        row["success_lo"], row["success_hi"] = _wilson(int(ok.sum()), len(sub))
+        row["success_lo"], row["success_hi"] = wilson_interval(int(ok.sum()), len(sub))
         for metric in SUMMARY_METRICS:
             if metric not in sub:
                 continue
             values = sub[metric].to_numpy(float)
             values = values[ok] if metric == "t_converge" else values[~div]
-            med, lo, hi = _median_ci(values)
+            med, lo, hi = median_ci(values)
             finite = values[np.isfinite(values)]
             q25, q75 = np.quantile(finite, [0.25, 0.75]) if len(finite) else (np.nan, np.nan)
             row.update(

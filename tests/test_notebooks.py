@@ -1,0 +1,54 @@
+"""Every notebook in notebooks/ runs top to bottom at tiny sizes (DQJAX_QUICK=1), so none can rot.
+
+The kernel is the current interpreter's ipykernel (jupyter_client starts the native ``python3``
+kernel with ``sys.executable``), so a fresh ``.venv`` needs no kernel installation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+def test_notebooks_are_found():
+    names = {p.name for p in NOTEBOOKS}
+    assert {"quickstart.ipynb", "sweep_exploration.ipynb"} <= names
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(path, tmp_path, monkeypatch):
+    monkeypatch.setenv("DQJAX_QUICK", "1")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.delenv("DQJAX_RESULTS", raising=False)
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(
+        nb,
+        kernel_name="python3",
+        timeout=600,
+        resources={"metadata": {"path": str(tmp_path)}},
+    )
+    client.execute()
+    errors = [
+        out
+        for cell in nb.cells
+        if cell.cell_type == "code"
+        for out in cell.get("outputs", [])
+        if out.get("output_type") == "error"
+    ]
+    assert not errors
+    # every code cell ran and the plots were produced
+    assert all(c.get("execution_count") for c in nb.cells if c.cell_type == "code")
+    images = [
+        o
+        for c in nb.cells
+        if c.cell_type == "code"
+        for o in c.get("outputs", [])
+        if "image/png" in o.get("data", {})
+    ]
+    assert images, "the notebook should show at least one figure"
