@@ -29,7 +29,77 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["kinematics", "forward_kinematics", "spatial_jacobian"]
+__all__ = ["kinematics", "forward_kinematics", "spatial_jacobian", "sincos"]
+
+# Cody-Waite splits of π/2 (the leading parts have few bits, so k·C1 is exact) and minimax
+# polynomials for sin and cos on [−π/4, π/4], by dtype (Cephes sinf/sin coefficients).
+_SINCOS = {
+    "float32": (
+        (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8),
+        (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1),
+        (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2),
+    ),
+    "float64": (
+        (1.57079625129699707031, 7.54978941586159635336e-8, 5.3903028581581190529e-15),
+        (
+            1.58962301576546568060e-10,
+            -2.50507477628578072866e-8,
+            2.75573136213857245213e-6,
+            -1.98412698295895385996e-4,
+            8.33333333332211858878e-3,
+            -1.66666666666666307295e-1,
+        ),
+        (
+            -1.13585365213876817300e-11,
+            2.08757008419747316778e-9,
+            -2.75573141792967388112e-7,
+            2.48015872888517045348e-5,
+            -1.38888888888730564116e-3,
+            4.16666666666665929218e-2,
+        ),
+    ),
+}
+
+
+def _horner(coeffs, x):
+    acc = coeffs[0]
+    for c in coeffs[1:]:
+        acc = acc * x + c
+    return acc
+
+
+@jax.custom_jvp
+def sincos(x: Array) -> tuple[Array, Array]:
+    """``(sin x, cos x)`` with one shared range reduction; element-wise, float32/float64/float16.
+
+    XLA's CPU ``sin`` and ``cos`` are evaluated separately and were half of the kinematics
+    kernel's time. Here ``x = k π/2 + r`` (Cody-Waite, three-part π/2), ``|r| ≤ π/4``, then minimax
+    polynomials (Cephes) and a quadrant swap: within ~2 ulp of the libm result for
+    ``|x| < 1e4`` (accuracy degrades slowly beyond). Derivatives are exact: ``(cos, −sin)``.
+    """
+    dtype = x.dtype
+    key = "float64" if dtype == jnp.float64 else "float32"
+    (c1, c2, c3), sin_p, cos_p = _SINCOS[key]
+    work = x if key == "float64" or dtype == jnp.float32 else x.astype(jnp.float32)
+    k = jnp.round(work * (2.0 / jnp.pi))
+    r = ((work - k * c1) - k * c2) - k * c3
+    r2 = r * r
+    sin_r = r + r * r2 * _horner(sin_p, r2)
+    cos_r = 1.0 - 0.5 * r2 + r2 * r2 * _horner(cos_p, r2)
+    j = k - 4.0 * jnp.floor(0.25 * k)  # quadrant 0..3
+    odd = (j == 1.0) | (j == 3.0)
+    s = jnp.where(odd, cos_r, sin_r)
+    c = jnp.where(odd, sin_r, cos_r)
+    s = jnp.where(j >= 2.0, -s, s)
+    c = jnp.where((j == 1.0) | (j == 2.0), -c, c)
+    return s.astype(dtype), c.astype(dtype)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
 
 
 def _qmul(p, q):
@@ -67,22 +137,32 @@ def _qmul_conj_vec(p, q):
     )
 
 
-def _step(pr, ps, u, m, c, s, want_jac: bool):
-    """One joint: ``P ← P ∘ E_i`` and optionally the column ``P ∘ Ŝ_i ∘ P*`` (tuples of arrays)."""
-    a = _qmul_pure(pr, u)  # P_r ∘ u
-    b = tuple(  # P_r ∘ m + P_s ∘ u
-        x + y for x, y in zip(_qmul_pure(pr, m), _qmul_pure(ps, u), strict=True)
-    )
+def _step(P, u, m, c, s, want_jac: bool):
+    """One joint: ``P ← P ∘ E_i`` and optionally the column ``P ∘ Ŝ_i ∘ P*``.
+
+    ``P`` is an ``(8, ...)`` array, ``u``, ``m`` 3-tuples, ``c``, ``s`` arrays of the batch shape.
+    ``a = P_r ∘ u`` and ``b = P_r ∘ m + P_s ∘ u`` feed both outputs; they are stacked and
+    materialised once (``optimization_barrier``) so that XLA does not recompute them inside every
+    output's fusion.
+    """
+    pr = tuple(P[k] for k in range(4))
+    ps = tuple(P[k] for k in range(4, 8))
+    a = _qmul_pure(pr, u)
+    b = tuple(x + y for x, y in zip(_qmul_pure(pr, m), _qmul_pure(ps, u), strict=True))
+    ab, P = jax.lax.optimization_barrier((jnp.stack([*a, *b]), P))
+    a = tuple(ab[k] for k in range(4))
+    b = tuple(ab[k] for k in range(4, 8))
+    pr = tuple(P[k] for k in range(4))
+    ps = tuple(P[k] for k in range(4, 8))
     col = None
     if want_jac:
         w = _qmul_conj_vec(a, pr)
         v1 = _qmul_conj_vec(b, pr)
         v2 = _qmul_conj_vec(a, ps)
-        col = (*w, *(x + y for x, y in zip(v1, v2, strict=True)))
+        col = jnp.stack([*w, *(x + y for x, y in zip(v1, v2, strict=True))])
     # E_i = (c, s u) + ε(0, s m):  P_r ∘ E_r = c P_r + s a,  P_r ∘ E_s + P_s ∘ E_r = c P_s + s b.
-    pr = tuple(c * x + s * y for x, y in zip(pr, a, strict=True))
-    ps = tuple(c * x + s * y for x, y in zip(ps, b, strict=True))
-    return pr, ps, col
+    P = jnp.stack([c * x + s * y for x, y in zip(pr + ps, a + b, strict=True)])
+    return P, col
 
 
 @functools.partial(jax.jit, static_argnames=("want_pose", "want_jac"))
@@ -96,8 +176,9 @@ def _kernel(screws: Array, home: Array, q: Array, want_pose: bool, want_jac: boo
     dtype = q.dtype
     screws = jnp.asarray(screws, dtype=dtype)
     home = jnp.asarray(home, dtype=dtype)
-    half = 0.5 * jnp.moveaxis(q, -1, 0)  # (n, ...): structure of arrays, batch last
-    cos_h, sin_h = jnp.cos(half), jnp.sin(half)
+    # (n, ...): structure of arrays, batch last; transposed once (materialised) before sin/cos.
+    half = jax.lax.optimization_barrier(0.5 * jnp.moveaxis(q, -1, 0))
+    sin_h, cos_h = sincos(half)
     batch = q.shape[:-1]
     zero = jnp.zeros(batch, dtype)
 
@@ -108,12 +189,9 @@ def _kernel(screws: Array, home: Array, q: Array, want_pose: bool, want_jac: boo
 
     def body(P, x):
         c, s, S = x
-        pr = tuple(P[k] for k in range(4))
-        ps = tuple(P[k] for k in range(4, 8))
         u = tuple(S[k] for k in range(3))
         m = tuple(S[k] for k in range(3, 6))
-        pr, ps, col = _step(pr, ps, u, m, c, s, want_jac)
-        return jnp.stack([*pr, *ps]), (jnp.stack(col) if want_jac else None)
+        return _step(P, u, m, c, s, want_jac)
 
     P, cols = jax.lax.scan(body, P, (cos_h[1:], sin_h[1:], screws[1:]))
 
