@@ -45,13 +45,30 @@ def small_threshold(dtype) -> float:
 
 
 def tiny(dtype) -> float:
-    """A squared norm below which a vector is treated as exactly zero (e.g. no rotation at all)."""
+    """``eps²``: a squared *unit-scale* norm below which it is treated as exactly zero (e.g. the
+    vector part of a unit quaternion: no rotation at all). 1.4e-14 (float32), 4.9e-32 (float64).
+
+    Not for dimensional quantities (lengths): use ``smallest_normal`` there.
+    """
     return float(np.finfo(np.dtype(dtype)).eps ** 2)
 
 
+def smallest_normal(dtype) -> float:
+    """The smallest positive normal number of the dtype (1.2e-38 float32, 2.2e-308 float64).
+
+    Below it a square is treated as zero: its square root and reciprocal are still finite
+    (``1/√x`` ≤ 1e19 in float32), so values and first derivatives cannot overflow.
+    """
+    return float(np.finfo(np.dtype(dtype)).tiny)
+
+
 def safe_sqrt(sq: Array) -> Array:
-    """``sqrt`` of a non-negative array with a finite (zero) gradient where ``sq`` is ~0."""
-    is_zero = sq <= tiny(sq.dtype)
+    """``sqrt`` of a non-negative array with a finite (zero) gradient where ``sq`` is 0.
+
+    Squares below the dtype's smallest normal number count as 0 (so ``safe_norm`` of a vector
+    of length 1e-9 in float32 is 1e-9, not 0).
+    """
+    is_zero = sq <= smallest_normal(sq.dtype)
     return jnp.where(is_zero, 0.0, jnp.sqrt(jnp.where(is_zero, 1.0, sq)))
 
 

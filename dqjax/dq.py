@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -26,7 +27,15 @@ from jax.experimental import checkify
 from jaxtyping import ArrayLike, Bool, Float
 
 from dqjax import dual, quat
-from dqjax._numerics import as_float, check_last_dim, cross, dot, safe_norm, safe_sqrt, tiny
+from dqjax._numerics import (
+    as_float,
+    check_last_dim,
+    cross,
+    dot,
+    safe_sqrt,
+    smallest_normal,
+    tiny,
+)
 
 __all__ = [
     "identity",
@@ -97,7 +106,10 @@ def conjugate(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
 
 def inverse(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
     """Multiplicative inverse of any dual quaternion with ``r ≠ 0``:
-    ``(r + εs)⁻¹ = r⁻¹ − ε r⁻¹ s r⁻¹`` with ``r⁻¹ = r*/‖r‖²``; equals ``conjugate`` for unit ones."""
+    ``(r + εs)⁻¹ = r⁻¹ − ε r⁻¹ s r⁻¹`` with ``r⁻¹ = r*/‖r‖²``.
+
+    Equals ``conjugate`` for unit dual quaternions.
+    """
     q = check_last_dim(q, 8, "q")
     r, s = _parts(q)
     r_inv = quat._conj(r) / dot(r, r, keepdims=True)
@@ -127,7 +139,9 @@ def _default_atol(dtype) -> float:
 
 
 def is_unit(q: Float[ArrayLike, "*b 8"], atol: float | None = None) -> Bool[Array, "*b"]:
-    """Whether each ``q̂`` is a finite unit dual quaternion: ``|‖r‖² − 1| ≤ atol``, ``|⟨r,s⟩| ≤ atol``.
+    """Whether each ``q̂`` is a finite unit dual quaternion.
+
+    Unit means ``|‖r‖² − 1| ≤ atol`` and ``|⟨r, s⟩| ≤ atol`` (``‖q̂‖ = 1 + ε0``, eq. 8).
 
     ``atol`` defaults to ``eps^(2/3)`` of the dtype (2.4e-5 in float32, 3.7e-11 in float64).
     """
@@ -148,12 +162,10 @@ def check_unit(q: Float[ArrayLike, "*b 8"], name: str = "q", atol: float | None 
     """
     q = check_last_dim(q, 8, name)
     ok = is_unit(q, atol)
-    try:
-        all_ok = bool(jnp.all(ok))
-    except Exception:  # a tracer: defer the check to checkify
+    if isinstance(ok, jax.core.Tracer):  # under jit/vmap/grad: defer the check to checkify
         checkify.check(jnp.all(ok), f"{name} must contain unit dual quaternions (‖r‖=1, ⟨r,s⟩=0)")
         return q
-    if not all_ok:
+    if not bool(jnp.all(ok)):
         bad = np.argwhere(~np.asarray(ok))
         first = tuple(int(i) for i in bad[0])
         r, s = np.asarray(q[first][:4]), np.asarray(q[first][4:])
@@ -166,9 +178,16 @@ def check_unit(q: Float[ArrayLike, "*b 8"], name: str = "q", atol: float | None 
 
 
 def shortest(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
-    """Return ``q̂`` or ``−q̂``, whichever has ``r_w ≥ 0`` (same pose; screw angle θ ≤ π)."""
-    q = check_last_dim(q, 8, "q")
-    return jnp.where(q[..., :1] < 0, -q, q)
+    """Return ``q̂`` or ``−q̂``, whichever has ``r_w ≥ 0`` (same pose; screw angle θ ≤ π).
+
+    At ``r_w = 0`` exactly (θ = π) the sign making the first non-zero of ``r_x, r_y, r_z``
+    positive is taken, so ``q̂`` and ``−q̂`` give bit-identical logs, screws and errors.
+    """
+    return _shortest(check_last_dim(q, 8, "q"))
+
+
+def _shortest(q: Array) -> Array:
+    return jnp.where(quat._negative_hemisphere(q[..., :4]), -q, q)
 
 
 def from_translation_rotation(
@@ -257,7 +276,7 @@ def integrate(
 
 
 def _log(q: Array) -> Array:
-    q = jnp.where(q[..., :1] < 0, -q, q)
+    q = _shortest(q)
     r = q[..., :4]
     t = _translation(q)
     c1, k, g, _ = quat._log_coefficients(r)
@@ -328,7 +347,7 @@ def screw_parameters(q: Float[ArrayLike, "*b 8"]) -> ScrewParameters:
     infinity); quantities that stay smooth there, such as ``θ m``, are better taken from ``log``.
     """
     q = check_last_dim(q, 8, "q")
-    q = jnp.where(q[..., :1] < 0, -q, q)
+    q = _shortest(q)
     r = q[..., :4]
     w, rv = r[..., 0], r[..., 1:]
     t = _translation(q)
@@ -344,7 +363,7 @@ def screw_parameters(q: Float[ArrayLike, "*b 8"]) -> ScrewParameters:
     m_rot = 0.5 * cot_half[..., None] * t_perp - 0.5 * cross(l_rot, t)
     # Pure-translation branch (and zero motion).
     t2 = dot(t, t)
-    moving = t2 > tiny(q.dtype)
+    moving = t2 > smallest_normal(q.dtype)
     d_tr = safe_sqrt(t2)
     e_z = jnp.asarray([0.0, 0.0, 1.0], dtype=q.dtype)
     l_tr = jnp.where(moving[..., None], t / jnp.where(moving, d_tr, 1.0)[..., None], e_z)
@@ -370,15 +389,15 @@ def from_screw_parameters(
     """
     l = check_last_dim(l, 3, "l")
     m = check_last_dim(m, 3, "m")
-    dtype = jnp.result_type(l, m, as_float(theta, "theta"), as_float(d, "d"))
-    half = 0.5 * jnp.asarray(theta, dtype=dtype)
-    d = jnp.asarray(d, dtype=dtype)
-    c, s = jnp.cos(half)[..., None], jnp.sin(half)[..., None]
-    hd = 0.5 * d[..., None]
-    r = jnp.concatenate([c, s * l], axis=-1)
-    sd = jnp.concatenate([-hd * s, hd * c * l + s * m], axis=-1)
-    r, sd = jnp.broadcast_arrays(r, sd)
-    return jnp.concatenate([r, sd], axis=-1)
+    theta, d = as_float(theta, "theta"), as_float(d, "d")
+    dtype = jnp.result_type(l, m, theta, d)
+    batch = jnp.broadcast_shapes(theta.shape, d.shape, l.shape[:-1], m.shape[:-1])
+    half = jnp.broadcast_to(0.5 * theta.astype(dtype), batch)[..., None]
+    hd = jnp.broadcast_to(0.5 * d.astype(dtype), batch)[..., None]
+    l = jnp.broadcast_to(l.astype(dtype), (*batch, 3))
+    m = jnp.broadcast_to(m.astype(dtype), (*batch, 3))
+    c, s = jnp.cos(half), jnp.sin(half)
+    return jnp.concatenate([c, s * l, -hd * s, hd * c * l + s * m], axis=-1)
 
 
 def power(q: Float[ArrayLike, "*b 8"], tau: Float[ArrayLike, "*b"]) -> Float[Array, "*b 8"]:
@@ -406,4 +425,4 @@ def error(q_desired: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> F
     q_desired = check_last_dim(q_desired, 8, "q_desired")
     q = check_last_dim(q, 8, "q")
     e = _mul(q_desired, _conj(q))
-    return jnp.where(e[..., :1] < 0, -e, e)
+    return _shortest(e)

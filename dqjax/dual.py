@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from dqjax._numerics import as_float, check_last_dim, cross, dot, safe_norm, tiny
+from dqjax._numerics import as_float, check_last_dim, cross, dot, safe_norm, smallest_normal
 
 __all__ = [
     "number",
@@ -63,14 +63,17 @@ def split(a: Array) -> tuple[Array, Array]:
 
 
 def multiply(a: Float[ArrayLike, "*b 2"], b: Float[ArrayLike, "*b 2"]) -> Float[Array, "*b 2"]:
-    """Dual-number product (eq. 3): ``(a_r + ε a_t)(b_r + ε b_t) = a_r b_r + ε(a_r b_t + a_t b_r)``."""
+    """Dual-number product (eq. 3).
+
+    ``(a_r + ε a_t)(b_r + ε b_t) = a_r b_r + ε(a_r b_t + a_t b_r)``.
+    """
     a, b = check_last_dim(a, 2, "a"), check_last_dim(b, 2, "b")
     ar, at, br, bt = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
     return jnp.stack([ar * br, ar * bt + at * br], axis=-1)
 
 
 def _safe_inverse(x: Array) -> Array:
-    nonzero = jnp.abs(x) > tiny(x.dtype)
+    nonzero = jnp.abs(x) > smallest_normal(x.dtype)
     return jnp.where(nonzero, 1.0 / jnp.where(nonzero, x, 1.0), 0.0)
 
 
@@ -84,7 +87,10 @@ def divide(a: Float[ArrayLike, "*b 2"], b: Float[ArrayLike, "*b 2"]) -> Float[Ar
 
 
 def scale(s: Float[ArrayLike, "*b 2"], a: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2n"]:
-    """Dual number times dual vector: ``(s_r + ε s_t)(a_r + ε a_t) = s_r a_r + ε(s_r a_t + s_t a_r)``."""
+    """Dual number ``(..., 2)`` times dual vector ``(..., 2n)``.
+
+    ``(s_r + ε s_t)(a_r + ε a_t) = s_r a_r + ε(s_r a_t + s_t a_r)``.
+    """
     s = check_last_dim(s, 2, "s")
     ar, at = split(as_float(a, "a"))
     sr, st = s[..., :1], s[..., 1:]
@@ -129,9 +135,7 @@ def odot(a: Float[ArrayLike, "*b 2n"], b: Float[ArrayLike, "*b 2n"]) -> Float[Ar
     return a * b
 
 
-def cross_product(
-    a: Float[ArrayLike, "*b 6"], b: Float[ArrayLike, "*b 6"]
-) -> Float[Array, "*b 6"]:
+def cross_product(a: Float[ArrayLike, "*b 6"], b: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 6"]:
     """Dual cross product of dual 3-vectors: ``a_r × b_r + ε(a_r × b_t + a_t × b_r)``."""
     a, b = check_last_dim(a, 6, "a"), check_last_dim(b, 6, "b")
     ar, at, br, bt = a[..., :3], a[..., 3:], b[..., :3], b[..., 3:]
@@ -141,7 +145,8 @@ def cross_product(
 def greater(a: Float[ArrayLike, "*b 2n"], b: Float[ArrayLike, "*b 2n"]) -> Bool[Array, "*b n"]:
     """Dual comparison (section 2.1): ``â > b̂`` iff ``a_r > b_r`` and ``a_t > b_t``, per component.
 
-    For dual numbers ``(..., 2)`` the result has shape ``(..., 1)``; index ``[..., 0]`` for a scalar.
+    For dual numbers ``(..., 2)`` the result has shape ``(..., 1)``; index ``[..., 0]`` for a
+    scalar.
     """
     ar, at = split(as_float(a, "a"))
     br, bt = split(as_float(b, "b"))

@@ -73,9 +73,26 @@ def from_axis_angle(axis: Float[ArrayLike, "*b 3"], angle: Float[ArrayLike, "*b"
     return jnp.concatenate([jnp.cos(half), jnp.sin(half) * axis], axis=-1)
 
 
-def shortest(q: Array) -> Array:
-    """Return ``q`` or ``−q``, whichever has ``w ≥ 0`` (the same rotation, angle in [0, π])."""
-    return jnp.where(q[..., :1] < 0, -q, q)
+def _negative_hemisphere(q: Array) -> Array:
+    """``(..., 1)`` mask of quaternions to negate for the canonical sign: ``w < 0``, or, at exactly
+    ``w = 0`` (θ = π), the first non-zero of ``(x, y, z)`` negative. So ``q`` and ``−q`` always
+    map to the same representative."""
+    w, x, y, z = (q[..., i : i + 1] for i in range(4))
+    tie = (x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))
+    return (w < 0) | ((w == 0) & tie)
+
+
+def _shortest(q: Array) -> Array:
+    return jnp.where(_negative_hemisphere(q), -q, q)
+
+
+def shortest(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
+    """Return ``q`` or ``−q``, whichever has ``w ≥ 0`` (the same rotation, angle in [0, π]).
+
+    At ``w = 0`` exactly the sign making the first non-zero of ``(x, y, z)`` positive is taken, so
+    ``shortest(q) == shortest(−q)`` bit for bit.
+    """
+    return _shortest(check_last_dim(q, 4, "q"))
 
 
 def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
@@ -98,12 +115,12 @@ def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
     c1_l = 2.0 * h_l / n_l
     k_l = h_l * w_l / n_l
     g_l = (1.0 - k_l) / (4.0 * jnp.where(small, 1.0, h_l * h_l))
-    # Small branch: atan(ρ)/ρ = 1 − ρ²/3 + ρ⁴/5; h² = ρ² − 2ρ⁴/3; g = 1/12 + h²/180 + h⁴/1890.
+    # Small branch: atan(ρ)/ρ = 1 − ρ²/3 + ρ⁴/5; g = 1/12 + h²/180 + h⁴/1890.
     w_s = jnp.where(small, w, 1.0)
     rho2 = jnp.where(small, n2 / (w_s * w_s), 0.0)
     k_s = 1.0 - rho2 / 3.0 + rho2 * rho2 / 5.0
     c1_s = 2.0 * k_s / w_s
-    h2_s = rho2 - (2.0 / 3.0) * rho2 * rho2
+    h2_s = k_s * k_s * rho2  # h = atan(ρ) = k ρ: as accurate as k (the series in h² is not)
     g_s = 1.0 / 12.0 + h2_s / 180.0 + h2_s * h2_s / 1890.0
     c1 = jnp.where(small, c1_s, c1_l)
     k = jnp.where(small, k_s, k_l)
@@ -114,7 +131,7 @@ def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
 
 def log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     """Rotation vector ``θℓ`` of a unit quaternion along the shortest path, θ ∈ [0, π]."""
-    q = shortest(check_last_dim(q, 4, "q"))
+    q = _shortest(check_last_dim(q, 4, "q"))
     c1, _, _, _ = _log_coefficients(q)
     return c1[..., None] * q[..., 1:]
 
@@ -195,4 +212,4 @@ def from_matrix(R: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
     chosen = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
     pivot = jnp.take_along_axis(pivots, best[..., None], axis=-1)
     q = chosen * (0.5 / jnp.sqrt(jnp.maximum(pivot, 1e-30)))
-    return shortest(q)
+    return _shortest(q)
