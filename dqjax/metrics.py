@@ -1,0 +1,216 @@
+"""Reference paths and per-sample metrics of a closed-loop trial (math.md §7).
+
+Every function here is pure, broadcasts over leading batch axes and works in float32 and float64.
+The rollout (``dqjax.rollout``) calls the per-sample functions inside its ``lax.scan`` and keeps
+only running sums, maxima and counters; :func:`trajectory_metrics` computes the same path metrics
+from a recorded trajectory (used to check the accumulators and for plots).
+
+Definitions (``p`` the flange position, ``p_0`` at the start, ``p_d`` at the goal, all in metres in
+the base frame; angles in radians):
+
+- Pose error ``q̂_e = q̂_d ∘ q̂*`` (eq. 20, shortest path) with screw parameters
+  ``(θ_e, d_e, ℓ_e, m_e)``; position error ``‖p_d − p‖``; rotation error ``θ_e``;
+  error-screw norm ``‖2 ln q̂_e‖ = ‖(θ_e ℓ_e, d_e ℓ_e + θ_e m_e)‖`` (a 6-vector norm mixing rad
+  and m, as in the paper's convergence plots).
+- Screw reference ("screw extrapolation"):
+  ``q̂_ref(τ) = exp(½ τ (θ_0 + ε d_0)(ℓ_0 + ε m_0)) ∘ q̂_0`` with ``(θ_0, d_0, ℓ_0, m_0)`` the
+  initial error screw and the rotation progress ``τ = 1 − θ_e/θ_0``; for ``θ_0`` below a dtype
+  threshold the translation progress ``τ = 1 − ‖p_d − p‖/‖p_d − p_0‖`` is used instead (and
+  ``τ = 0`` when both vanish, i.e. the goal is the start). τ is not clipped: an error that
+  grows past its initial value extrapolates the screw backwards. Deviation
+  ``e_screw = ‖p − p_ref‖``.
+- Straight line: ``u = (p_d − p_0)/‖p_d − p_0‖``, ``e_line = ‖(I − u uᵀ)(p − p_0)‖``; when
+  ``p_d = p_0`` (pure rotation about the flange) ``e_line = ‖p − p_0‖``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jaxtyping import ArrayLike, Float
+
+from dqjax import dq
+from dqjax._numerics import check_last_dim, dot, safe_norm, safe_sqrt, tiny
+
+__all__ = [
+    "PoseErrors",
+    "ScrewReference",
+    "LineReference",
+    "pose_errors",
+    "screw_reference",
+    "screw_reference_position",
+    "screw_deviation",
+    "line_reference",
+    "line_deviation",
+    "trajectory_metrics",
+    "rotation_threshold",
+]
+
+
+def rotation_threshold(dtype) -> float:
+    """Initial error angle ``θ_0`` (rad) below which the screw reference uses translation progress.
+
+    Rotation progress ``1 − θ_e/θ_0`` carries a relative error ~eps/θ_0 while using translation
+    progress on a slightly curved screw costs ~θ_0/8 of the path; they balance at θ_0 ~ √(8 eps).
+    float32: 1.4e-3 rad, float64: 6e-8 rad.
+    """
+    return float(4.0 * np.sqrt(np.finfo(np.dtype(dtype)).eps))
+
+
+class PoseErrors(NamedTuple):
+    """Errors of a pose with respect to a goal (shapes ``(...)``).
+
+    Attributes:
+        pos: ``‖p_d − p‖`` (m).
+        rot: rotation angle ``θ_e ∈ [0, π]`` of ``r_d ∘ r*`` (rad).
+        screw: ``‖2 ln q̂_e‖``, the norm of the 6-D error screw ``(θ_e ℓ_e, d_e ℓ_e + θ_e m_e)``.
+    """
+
+    pos: Array
+    rot: Array
+    screw: Array
+
+
+def pose_errors(pose: Float[ArrayLike, "*b 8"], goal: Float[ArrayLike, "*b 8"]) -> PoseErrors:
+    """Position, rotation and error-screw norms of ``pose`` with respect to ``goal`` (eq. 20)."""
+    pose = check_last_dim(pose, 8, "pose")
+    goal = check_last_dim(goal, 8, "goal")
+    e = dq.error(goal, pose)
+    rv = e[..., 1:4]
+    rot = 2.0 * jnp.arctan2(safe_norm(rv), jnp.abs(e[..., 0]))
+    pos = safe_norm(dq.translation(goal) - dq.translation(pose))
+    screw = safe_norm(dq.log(e))
+    return PoseErrors(pos=pos, rot=rot, screw=screw)
+
+
+class ScrewReference(NamedTuple):
+    """The screw reference path of one trial (math.md §7), from its start pose and goal.
+
+    Attributes:
+        pose0: ``(..., 8)`` start pose q̂_0.
+        xi0: ``(..., 6)`` initial error screw ``2 ln(q̂_d ∘ q̂_0*) = (θ_0 ℓ_0, d_0 ℓ_0 + θ_0 m_0)``.
+        theta0: ``(...)`` initial error angle θ_0 (rad).
+        dist0: ``(...)`` initial distance ``‖p_d − p_0‖`` (m).
+    """
+
+    pose0: Array
+    xi0: Array
+    theta0: Array
+    dist0: Array
+
+
+def screw_reference(pose0: Float[ArrayLike, "*b 8"], goal: Float[ArrayLike, "*b 8"]):
+    """The :class:`ScrewReference` of a trial starting at ``pose0`` with goal ``goal``."""
+    pose0 = check_last_dim(pose0, 8, "pose0")
+    goal = check_last_dim(goal, 8, "goal")
+    pose0, goal = jnp.broadcast_arrays(pose0, goal)
+    err = pose_errors(pose0, goal)
+    return ScrewReference(
+        pose0=pose0, xi0=dq.log(dq.error(goal, pose0)), theta0=err.rot, dist0=err.pos
+    )
+
+
+def _progress(ref: ScrewReference, err: PoseErrors) -> Array:
+    """Progress τ along the reference screw from the current errors (see the module docstring)."""
+    rotating = ref.theta0 > rotation_threshold(ref.theta0.dtype)
+    moving = ref.dist0 > tiny(ref.dist0.dtype) ** 0.25
+    tau_rot = 1.0 - err.rot / jnp.where(rotating, ref.theta0, 1.0)
+    tau_tr = 1.0 - err.pos / jnp.where(moving, ref.dist0, 1.0)
+    return jnp.where(rotating, tau_rot, jnp.where(moving, tau_tr, 0.0))
+
+
+def screw_reference_position(ref: ScrewReference, err: PoseErrors) -> Float[Array, "*b 3"]:
+    """Position ``p_ref`` of the screw reference at the progress given by the current errors."""
+    tau = _progress(ref, err)
+    return dq.translation(dq.multiply(dq.exp(tau[..., None] * ref.xi0), ref.pose0))
+
+
+def screw_deviation(
+    ref: ScrewReference, pose: Float[ArrayLike, "*b 8"], err: PoseErrors
+) -> Float[Array, "*b"]:
+    """``‖p − p_ref(τ)‖`` (m): distance of the flange from the screw reference (math.md §7)."""
+    p = dq.translation(check_last_dim(pose, 8, "pose"))
+    return safe_norm(p - screw_reference_position(ref, err))
+
+
+class LineReference(NamedTuple):
+    """The straight segment from ``p0`` towards ``p_goal``.
+
+    Attributes:
+        p0: ``(..., 3)`` start position.
+        u: ``(..., 3)`` unit direction (zero when the goal position equals the start).
+    """
+
+    p0: Array
+    u: Array
+
+
+def line_reference(p0: Float[ArrayLike, "*b 3"], p_goal: Float[ArrayLike, "*b 3"]) -> LineReference:
+    """The :class:`LineReference` from ``p0`` to ``p_goal`` (``u = 0`` if they coincide)."""
+    p0 = check_last_dim(p0, 3, "p0")
+    p_goal = check_last_dim(p_goal, 3, "p_goal")
+    p0, p_goal = jnp.broadcast_arrays(p0, p_goal)
+    delta = p_goal - p0
+    n2 = dot(delta, delta)
+    moving = n2 > tiny(delta.dtype) ** 0.5
+    n = jnp.sqrt(jnp.where(moving, n2, 1.0))
+    u = jnp.where(moving[..., None], delta / n[..., None], 0.0)
+    return LineReference(p0=p0, u=u)
+
+
+def line_deviation(ref: LineReference, p: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b"]:
+    """``‖(I − u uᵀ)(p − p_0)‖`` (m): distance of ``p`` from the straight line (math.md §7)."""
+    w = check_last_dim(p, 3, "p") - ref.p0
+    along = dot(w, ref.u)
+    # ‖w‖² − (w·u)² is cancellation-prone; project explicitly instead.
+    return safe_sqrt(dot(w - along[..., None] * ref.u, w - along[..., None] * ref.u))
+
+
+def trajectory_metrics(
+    q: Float[ArrayLike, "*b T n"],
+    pose: Float[ArrayLike, "*b T 8"],
+    goal: Float[ArrayLike, "*b 8"],
+    t: Float[ArrayLike, " T"],
+    tolerance: tuple[float, float] = (1e-3, 1e-3),
+) -> dict[str, Array]:
+    """Path metrics of a recorded trajectory (every sample counted), as a dict of ``(...)`` arrays.
+
+    The independent, whole-trajectory version of the rollout's accumulators: ``converged``,
+    ``t_converge``, ``final_pos_err``, ``final_rot_err``, ``final_err_norm``, ``rms_dev_screw``,
+    ``max_dev_screw``, ``rms_dev_line``, ``max_dev_line``, ``path_length``, ``joint_travel`` and
+    ``joint_travel_i`` (1-based). ``t_converge`` is ``t[-1]`` when the tolerance is never reached.
+    """
+    q = jnp.asarray(q)
+    pose = check_last_dim(pose, 8, "pose")
+    goal = check_last_dim(goal, 8, "goal")
+    t = jnp.asarray(t, dtype=pose.dtype)
+    goal_t = jnp.broadcast_to(goal[..., None, :], pose.shape)
+    err = pose_errors(pose, goal_t)
+    ref = screw_reference(pose[..., :1, :], goal[..., None, :])
+    dev_screw = screw_deviation(ref, pose, err)
+    p = dq.translation(pose)
+    line = line_reference(p[..., :1, :], dq.translation(goal)[..., None, :])
+    dev_line = line_deviation(line, p)
+    within = (err.pos <= tolerance[0]) & (err.rot <= tolerance[1])
+    reached = jnp.any(within, axis=-1)
+    first = jnp.argmax(within, axis=-1)
+    travel = jnp.sum(jnp.abs(jnp.diff(q, axis=-2)), axis=-2)
+    out = {
+        "converged": reached & within[..., -1],
+        "t_converge": jnp.where(reached, t[first], t[-1]),
+        "final_pos_err": err.pos[..., -1],
+        "final_rot_err": err.rot[..., -1],
+        "final_err_norm": err.screw[..., -1],
+        "rms_dev_screw": jnp.sqrt(jnp.mean(dev_screw**2, axis=-1)),
+        "max_dev_screw": jnp.max(dev_screw, axis=-1),
+        "rms_dev_line": jnp.sqrt(jnp.mean(dev_line**2, axis=-1)),
+        "max_dev_line": jnp.max(dev_line, axis=-1),
+        "path_length": jnp.sum(safe_norm(jnp.diff(p, axis=-2)), axis=-1),
+        "joint_travel": jnp.sum(travel, axis=-1),
+    }
+    for i in range(q.shape[-1]):
+        out[f"joint_travel_{i + 1}"] = travel[..., i]
+    return out
