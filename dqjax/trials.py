@@ -360,7 +360,7 @@ def _check_range(name, rng, lower_bound=0.0):
     return lo, hi
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5, 6, 7))
+@functools.partial(jax.jit, static_argnums=(0, 2, 6, 7))
 def _draw_screw_candidates(chain, key, m, angle_range, translation_range, axis_offset, margin, dt):
     kin = _kin()
     kq, kl, kc, ka, kd, ks = jax.random.split(key, 6)
@@ -369,9 +369,10 @@ def _draw_screw_candidates(chain, key, m, angle_range, translation_range, axis_o
     l = jax.random.normal(kl, (m, 3), dt)
     l = l / safe_norm(l, keepdims=True)
     c = dq.translation(pose0) + _uniform_ball(kc, (m,), axis_offset, dt)
-    angle = jax.random.uniform(ka, (m,), dt, *angle_range)
+    angle = angle_range[0] + (angle_range[1] - angle_range[0]) * jax.random.uniform(ka, (m,), dt)
     sign = jnp.where(jax.random.bernoulli(ks, 0.5, (m,)), 1.0, -1.0).astype(dt)
-    d = sign * jax.random.uniform(kd, (m,), dt, *translation_range)
+    t_lo, t_hi = translation_range
+    d = sign * (t_lo + (t_hi - t_lo) * jax.random.uniform(kd, (m,), dt))
     D = dq.from_screw_parameters(angle, d, l, cross(c, l))
     goal = dq.multiply(D, pose0)
     return q0, goal, angle, d
