@@ -1,0 +1,152 @@
+"""Closed-loop rollout throughput: trial-steps per second and compile time.
+
+One trial-step is the whole control step of one trial: kinematics (pose and J_s), controller,
+J_g conversion (decoupled), damped solve, plant integration and every metric accumulator.
+
+    python benchmarks/bench_rollout.py                       # CPU defaults: batch 4096, float32
+    python benchmarks/bench_rollout.py --batch 1048576 --steps 200 --mjx-batch 65536   # GPU
+    python benchmarks/bench_rollout.py --backends dq --controllers proportional --unroll 1 2 4
+
+Writes ``benchmarks/results/rollout_<device>.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _device_name() -> str:
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{d.platform}-{kind}".replace(" ", "_").lower()
+
+
+def _trials(chain, batch, dtype, seed=0):
+    from dqjax.kinematics import forward_kinematics, sample_configurations
+
+    k0, k1 = jax.random.split(jax.random.PRNGKey(seed))
+    q0 = sample_configurations(chain, k0, (batch,), 0.3, dtype=dtype)
+    q1 = sample_configurations(chain, k1, (batch,), 0.3, dtype=dtype)
+    return q0, forward_kinematics(chain, q1)
+
+
+def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
+    from dqjax import rollout as R
+
+    q0, goal = _trials(chain, batch, dtype)
+    kw = dict(steps=steps, backend=backend, unroll=unroll)
+    t0 = time.perf_counter()
+    out = R.rollout(chain, controller, {"k_r": 1.0, "k_t": 1.0}, q0, goal, **kw)
+    jax.block_until_ready(out.metrics)
+    first = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        gains = {"k_r": 1.0 + 0.1 * (i + 1), "k_t": 1.0}  # new values: must not recompile
+        t0 = time.perf_counter()
+        out = R.rollout(chain, controller, gains, q0, goal, **kw)
+        jax.block_until_ready(out.metrics)
+        times.append(time.perf_counter() - t0)
+    run = float(np.median(times))
+    return {
+        "controller": controller,
+        "backend": backend,
+        "batch": batch,
+        "steps": steps,
+        "dtype": str(jnp.dtype(dtype)),
+        "unroll": unroll,
+        "run_s": run,
+        "compile_s": max(first - run, 0.0),
+        "trial_steps_per_s": batch * (steps + 1) / run,
+        "converged_frac": float(np.mean(np.asarray(out.metrics["converged"]))),
+        "diverged_frac": float(np.mean(np.asarray(out.metrics["diverged"]))),
+    }
+
+
+def compile_time(chain, controller, dtype):
+    """Lowering + XLA compilation of the rollout alone (batch 4096, 2000 steps)."""
+    from dqjax import rollout as R
+
+    q0, goal = _trials(chain, 4096, dtype)
+    ctrl = R.get_controller(controller)
+    gains = R._prepare_gains(ctrl, {}, q0.dtype, (4096,))
+    static = R._Static(ctrl, "ideal", (), "dq", 2000, None, False, "theta_mu" in gains, 1)
+    scalars = tuple(jnp.asarray(x, q0.dtype) for x in (1 / 970, 1e-3, 1e-3, 1e-3, 1e-2))
+    t0 = time.perf_counter()
+    lowered = R._core_jit.lower(chain, gains, q0, goal, scalars, {}, static=static)
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    return {"controller": controller, "lower_s": t1 - t0, "compile_s": t2 - t1}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=4096)
+    p.add_argument("--mjx-batch", type=int, default=256, help="batch for the mjx backend")
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--mjx-steps", type=int, default=50)
+    p.add_argument("--backends", nargs="+", default=["dq", "mjx"])
+    p.add_argument("--controllers", nargs="+", default=["proportional", "decoupled"])
+    p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    p.add_argument("--unroll", nargs="+", type=int, default=[1])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-compile-time", action="store_true")
+    p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
+    args = p.parse_args(argv)
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.dtype(args.dtype)
+
+    from dqjax.kinematics import panda
+
+    chain = panda()
+    rows = []
+    for backend in args.backends:
+        batch = args.batch if backend == "dq" else args.mjx_batch
+        steps = args.steps if backend == "dq" else args.mjx_steps
+        for controller in args.controllers:
+            for unroll in args.unroll if backend == "dq" else [1]:
+                r = bench(chain, controller, backend, batch, steps, dtype, unroll, args.repeats)
+                rows.append(r)
+                print(
+                    f"{backend:4s} {controller:13s} B={batch:8d} steps={steps:5d} unroll={unroll} "
+                    f"{r['trial_steps_per_s']:10.3e} trial-steps/s  run {r['run_s']:.3f}s  "
+                    f"first call {r['run_s'] + r['compile_s']:.2f}s",
+                    flush=True,
+                )
+    compiles = []
+    if not args.no_compile_time:
+        for controller in args.controllers:
+            c = compile_time(chain, controller, dtype)
+            compiles.append(c)
+            print(f"compile {controller:13s} lower {c['lower_s']:.2f}s  XLA {c['compile_s']:.2f}s")
+    device = _device_name()
+    report = {
+        "device": device,
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "host": platform.node(),
+        "cpu_count": __import__("os").cpu_count(),
+        "results": rows,
+        "compile": compiles,
+    }
+    out = Path(args.out or Path(__file__).parent / "results" / f"rollout_{device}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    print(f"\n{'backend':8s} {'controller':14s} {'batch':>9s} {'trial-steps/s':>14s}")
+    for r in rows:
+        rate = r["trial_steps_per_s"]
+        print(f"{r['backend']:8s} {r['controller']:14s} {r['batch']:9d} {rate:14.3e}")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
