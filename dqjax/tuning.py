@@ -235,6 +235,86 @@ def _check_batch(q0, goal, chain):
     return q0, goal
 
 
+def _objective_impl(
+    params, fixed, chain, q0, goal, *, controller, plant, dt, steps, chunk, weights, backend
+):
+    gains = {**fixed, **to_gains(params)}
+    gains = {k: jnp.asarray(v, q0.dtype) for k, v in gains.items()}
+    terms = _terms(
+        chain,
+        controller,
+        gains,
+        q0,
+        goal,
+        plant=plant,
+        plant_params=plant.params,
+        dt=dt,
+        steps=steps,
+        chunk=chunk,
+        objective=weights,
+        backend=backend,
+    )
+    means = {k: jnp.mean(v) for k, v in terms.items()}
+    total = sum(getattr(weights, k) * means[k] for k in TERMS if getattr(weights, k))
+    return jnp.asarray(total, q0.dtype), means
+
+
+_STATIC = ("controller", "plant", "dt", "steps", "chunk", "weights", "backend")
+# Module-level jitted functions: a second call with the same configuration (and new gains, trials
+# or fixed-gain values) reuses the compiled code.
+_objective_jit = jax.jit(_objective_impl, static_argnames=_STATIC)
+_value_and_grad_jit = jax.jit(
+    jax.value_and_grad(_objective_impl, has_aux=True), static_argnames=_STATIC
+)
+
+
+def _default_chunk(steps: int) -> int:
+    """Steps per rematerialised chunk: a divisor of ``steps`` near ``√steps`` when there is one
+    (one compiled scan body instead of two), else ``round(√steps)``."""
+    root = max(1, round(math.sqrt(steps)))
+    for c in range(root, max(1, root // 2) - 1, -1):
+        if steps % c == 0:
+            return c
+    return root
+
+
+_PLANTS: dict = {}
+
+
+def _plant(name, chain, options):
+    """Build (once) the plant for ``name`` and ``options``: plants hold closures, so rebuilding one
+    would make it a new static argument and recompile."""
+    from dqjax.plants import Plant, get_plant
+
+    if isinstance(name, Plant):
+        return name
+    key = (name, tuple(sorted(dict(options or {}).items())), id(chain))
+    if key not in _PLANTS:
+        _PLANTS[key] = (get_plant(name, chain, **dict(options or {})), chain)
+    return _PLANTS[key][0]
+
+
+def _resolve(
+    chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt, tuned=()
+):
+    controller = get_controller(controller)
+    q0, goal = _check_batch(q0, goal, chain)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0 (seconds), got {dt}")
+    fixed = {**controller.default_gains, **dict(fixed_gains or {})}
+    # Gains that are tuned are dropped from the fixed ones, so that the compiled function depends
+    # only on which gains are tuned (a second call with other values does not recompile).
+    fixed = {k: jnp.asarray(v, q0.dtype) for k, v in fixed.items() if k not in tuned}
+    plant_obj = _plant(plant, chain, plant_options)
+    chunk = int(chunk or _default_chunk(steps))
+    static = dict(
+        controller=controller, plant=plant_obj, dt=float(dt), steps=int(steps), chunk=chunk
+    )
+    return q0, goal, fixed, static
+
+
 def objective(
     params: Mapping[str, Array],
     chain,
@@ -270,33 +350,22 @@ def objective(
     Returns:
         The scalar objective ``Σ_term weight · mean_trials(term)`` (and the terms).
     """
-    from dqjax.plants import get_plant
-
-    controller = get_controller(controller)
-    q0, goal = _check_batch(q0, goal, chain)
-    gains = {**controller.default_gains, **dict(fixed_gains or {}), **to_gains(params)}
-    gains = {k: jnp.asarray(v, q0.dtype) for k, v in gains.items()}
-    plant_obj = get_plant(plant, chain, **dict(plant_options or {}))
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    chunk = chunk or max(1, int(round(math.sqrt(steps))))
-    terms = _terms(
+    q0, goal, fixed, static = _resolve(
         chain,
         controller,
-        gains,
         q0,
         goal,
-        plant=plant_obj,
-        plant_params=plant_obj.params,
-        dt=dt,
-        steps=steps,
-        chunk=chunk,
-        objective=weights,
-        backend=backend,
+        fixed_gains,
+        plant,
+        plant_options,
+        steps,
+        chunk,
+        dt,
+        tuple(params),
     )
-    means = {k: jnp.mean(v) for k, v in terms.items()}
-    total = sum(getattr(weights, k) * means[k] for k in TERMS if getattr(weights, k))
-    total = jnp.asarray(total, q0.dtype)
+    total, means = _objective_jit(
+        params, fixed, chain, q0, goal, weights=weights, backend=backend, **static
+    )
     return (total, means) if return_terms else total
 
 
@@ -409,10 +478,14 @@ def tune(
         backend=backend,
     )
 
-    def loss(p, q0, goal):
-        return objective(p, chain, controller, q0, goal, **common)
-
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    def value_and_grad(p, q0, goal, fixed=fixed):
+        q0, goal, fixed_arr, static = _resolve(
+            chain, controller, q0, goal, fixed, plant, plant_options, steps, None, dt, tuple(p)
+        )
+        (value, _), grads = _value_and_grad_jit(
+            p, fixed_arr, chain, q0, goal, weights=weights, backend=backend, **static
+        )
+        return value, grads
 
     @jax.jit
     def update(p, s, g):
@@ -455,17 +528,15 @@ def tune(
     for label, g in (("initial", start), ("tuned", tuned)):
         p = {k: jnp.asarray(np.log(g[k]), dtype) for k in tunable}
         fixed_g = {k: v for k, v in g.items() if k not in tunable}
-        total, terms = jax.jit(
-            lambda p, q0, goal, fixed_g=fixed_g: objective(
-                p,
-                chain,
-                controller,
-                q0,
-                goal,
-                **{**common, "fixed_gains": fixed_g},
-                return_terms=True,
-            )
-        )(p, q0_h.astype(dtype), goal_h.astype(dtype))
+        total, terms = objective(
+            p,
+            chain,
+            controller,
+            q0_h.astype(dtype),
+            goal_h.astype(dtype),
+            **{**common, "fixed_gains": fixed_g},
+            return_terms=True,
+        )
         held_rows.append(
             {
                 "gains": label,

@@ -1,0 +1,209 @@
+"""Gain tuning: gradients against finite differences, finiteness at edge cases, a tuning run.
+
+Rollouts are short (tens of steps) and every test uses batches of ``N = 4`` trials and the same
+few configurations, so that the compiled objective and its gradient are reused across tests
+(compiling the gradient of a rollout costs far more than running it).
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dqjax import dq, tuning
+from dqjax.kinematics import forward_kinematics, panda, sample_configurations
+
+CHAIN = panda()
+STEPS = 40
+DT = 0.01  # coarse, so that a short horizon covers a good part of the motion
+WEIGHTS = tuning.Objective(
+    integrated_error=1.0,
+    terminal_error=0.5,
+    screw_deviation=10.0,
+    line_deviation=1.0,
+    joint_travel=0.01,
+    velocity_penalty=0.1,
+    twist_penalty=0.1,
+    twist_limits=(0.5, 0.2),
+)
+
+
+class _Trials(NamedTuple):
+    q0: jax.Array
+    goal: jax.Array
+    valid: np.ndarray
+
+
+def _sampler(chain, key, n):
+    k1, k2 = jax.random.split(key)
+    q0 = sample_configurations(chain, k1, (n,), margin=0.4)
+    q_goal = q0 + 0.3 * jax.random.normal(k2, q0.shape, q0.dtype)
+    return _Trials(q0, forward_kinematics(chain, q_goal), np.ones(n, bool))
+
+
+N = 4
+
+
+def _trials(dtype, n=N, seed=0):
+    t = _sampler(CHAIN, jax.random.PRNGKey(seed), n)
+    return jnp.asarray(t.q0, dtype), jnp.asarray(t.goal, dtype)
+
+
+def _edge_trials(dtype):
+    """Goal = start, pure translation, two normal screw goals."""
+    q0, goal = _trials(dtype)
+    pose0 = forward_kinematics(CHAIN, q0)
+    shift = dq.from_translation_rotation(
+        jnp.asarray([0.05, -0.03, 0.02], dtype), jnp.asarray([1.0, 0, 0, 0], dtype)
+    )
+    goal = goal.at[0].set(pose0[0]).at[1].set(dq.multiply(shift, pose0[1]))
+    return q0, goal
+
+
+CASES = [
+    ("proportional", {"k_r": 2.0, "k_t": 3.0, "damping": 1e-2}, "lag"),
+    ("bounded", {"k_r": 2.0, "k_t": 2.0, "theta_mu": 0.5, "d_mu": 0.1}, "ideal"),
+    ("decoupled", {"k_r": 1.5, "k_t": 2.5}, "lag"),
+]
+
+
+def _loss(controller, plant, q0, goal):
+    def f(params):
+        return tuning.objective(
+            params, CHAIN, controller, q0, goal, plant=plant, dt=DT, steps=STEPS, weights=WEIGHTS
+        )
+
+    return f
+
+
+@pytest.mark.parametrize("controller,gains,plant", CASES)
+def test_gradient_matches_central_differences_float64(controller, gains, plant):
+    q0, goal = _trials(jnp.float64)
+    params = tuning.to_params({k: np.float64(v) for k, v in gains.items()})
+    f = _loss(controller, plant, q0, goal)
+    value, grads = jax.value_and_grad(f)(params)
+    assert np.isfinite(float(value)) and float(value) > 0
+    h = 1e-5
+    for name in params:
+        up = {**params, name: params[name] + h}
+        down = {**params, name: params[name] - h}
+        fd = (float(f(up)) - float(f(down))) / (2 * h)
+        g = float(grads[name])
+        scale = max(abs(fd), 1e-6 * abs(float(value)))
+        assert abs(g - fd) <= 1e-4 * scale, (name, g, fd)
+
+
+@pytest.mark.parametrize(
+    "controller,gains,plant,dtype",
+    [(*CASES[0], jnp.float32), (*CASES[0], jnp.float64), (*CASES[1], jnp.float64)],
+)
+def test_gradients_finite_at_edge_cases(controller, gains, plant, dtype):
+    # A NaN in any trial's gradient would propagate into the batch mean, so one batch holding
+    # goal = start, a pure translation and two normal goals checks them all.
+    q0, goal = _edge_trials(dtype)
+    params = {k: jnp.asarray(np.log(v), dtype) for k, v in gains.items()}
+    value, grads = jax.value_and_grad(_loss(controller, plant, q0, goal))(params)
+    assert np.isfinite(float(value)) and value.dtype == dtype
+    for name, g in grads.items():
+        assert np.isfinite(float(g)), name
+        assert g.dtype == dtype
+
+
+def test_parameters_stay_positive_and_reject_nonpositive():
+    gains = tuning.to_gains({"k_r": jnp.asarray(-30.0), "k_t": jnp.asarray(5.0)})
+    assert float(gains["k_r"]) > 0 and np.isclose(float(gains["k_t"]), np.exp(5.0))
+    with pytest.raises(ValueError, match="k_t"):
+        tuning.to_params({"k_r": 1.0, "k_t": 0.0})
+    with pytest.raises(ValueError, match="joint_travel"):
+        tuning.Objective(joint_travel=-1.0)
+
+
+def test_unknown_tunable_name_is_rejected():
+    with pytest.raises(ValueError, match="theta_mu"):
+        tuning.tune(CHAIN, "proportional", tunable=("theta_mu",), sampler=_sampler, iterations=1)
+
+
+def test_objective_terms_match_a_direct_computation():
+    """Zero gains keep the arm still: every term has a closed form."""
+    q0, goal = _trials(jnp.float64)
+    params = tuning.to_params({"k_r": 1e-30, "k_t": 1e-30, "damping": 1e-2})
+    total, terms = tuning.objective(
+        params,
+        CHAIN,
+        "proportional",
+        q0,
+        goal,
+        plant="lag",
+        dt=DT,
+        steps=STEPS,
+        weights=WEIGHTS,
+        return_terms=True,
+    )
+    e = np.asarray(dq.log(dq.error(goal, forward_kinematics(CHAIN, q0))))
+    e2 = np.sum(e * e, axis=-1)
+    t_mid = (np.arange(STEPS) + 0.5) * DT
+    horizon = STEPS * DT
+    expected_int = np.mean(e2) * np.sum((t_mid / horizon) * DT / horizon)
+    np.testing.assert_allclose(float(terms["integrated_error"]), expected_int, rtol=1e-9)
+    np.testing.assert_allclose(float(terms["terminal_error"]), np.mean(e2), rtol=1e-9)
+    assert float(terms["joint_travel"]) < 1e-12
+    assert float(terms["screw_deviation"]) < 1e-20 and float(terms["line_deviation"]) < 1e-20
+    assert float(terms["velocity_penalty"]) == 0.0 and float(terms["twist_penalty"]) == 0.0
+
+
+def test_tuning_lowers_held_out_objective_and_is_reproducible():
+    kwargs = dict(
+        tunable=("k_r", "k_t", "damping"),
+        initial_gains={"k_r": 0.3, "k_t": 0.3, "damping": 1e-2},
+        sampler=_sampler,
+        plant="lag",
+        dt=DT,
+        steps=STEPS,
+        weights=WEIGHTS,
+        iterations=12,
+        batch_size=N,
+        learning_rate=0.2,
+        held_out=N,
+        seed=3,
+        dtype=jnp.float64,
+        progress=False,
+    )
+    result = tuning.tune(CHAIN, "proportional", **kwargs)
+    held = result.held_out.set_index("gains")["objective"]
+    assert held["tuned"] < 0.8 * held["initial"]
+    assert result.gains["k_r"] > 0.3 and result.gains["k_t"] > 0.3
+    assert result.n_rollouts == 12 * N
+    assert list(result.history["iteration"]) == list(range(12))
+    again = tuning.tune(CHAIN, "proportional", **kwargs)
+    np.testing.assert_array_equal(
+        result.history["objective"].to_numpy(), again.history["objective"].to_numpy()
+    )
+    assert result.gains == again.gains
+
+
+def test_grid_search_counts_rollouts_and_finds_the_minimum():
+    q0, goal = _trials(jnp.float64)
+    grid = {"k_r": [0.5, 2.0], "k_t": [0.5, 2.0, 4.0], "damping": [1e-2]}
+    df = tuning.grid_search(
+        CHAIN,
+        "proportional",
+        grid,
+        q0,
+        goal,
+        batch_points=4,
+        plant="lag",
+        dt=DT,
+        steps=STEPS,
+        weights=WEIGHTS,
+    )
+    assert len(df) == 6 and df.attrs["n_rollouts"] == 6 * N
+    # Each row agrees with a direct evaluation of the objective.
+    for _, row in df.iloc[[0, -1]].iterrows():
+        p = tuning.to_params({"k_r": row["k_r"], "k_t": row["k_t"], "damping": 1e-2})
+        direct = tuning.objective(
+            p, CHAIN, "proportional", q0, goal, plant="lag", dt=DT, steps=STEPS, weights=WEIGHTS
+        )
+        np.testing.assert_allclose(row["objective"], float(direct), rtol=1e-9)
+    assert df["objective"].is_monotonic_increasing
