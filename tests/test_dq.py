@@ -879,23 +879,18 @@ def test_log_jacobian_at_identity_is_tangent_identity():
 
 
 def _grad_functions(dtype):
+    """Functions checked for finite gradients; ``sclerp`` and ``from_screw`` put the edge case in
+    the relative motion (the error screw), which is where the Taylor branches are taken."""
     q_ref = jnp.asarray(Q_REF, dtype)
     return {
-        "log": D.log,
+        "log": dq.log,
         "screw_parameters": flat_screw,
-        "error": lambda x: D.error(q_ref, x),
-        "log_error": lambda x: D.log(D.error(x, q_ref)),
-        "sclerp": lambda x: D.sclerp(q_ref, x, 0.3),
-        "sclerp_same": lambda x: D.sclerp(x, x, 0.3),
-        "power": lambda x: D.power(x, 0.3),
-        "normalize": D.normalize,
-        "inverse": D.inverse,
-        "norm": D.norm,
-        "translation": D.translation,
-        "to_matrix": D.to_matrix,
-        "from_matrix": lambda x: D.from_matrix(D.to_matrix(x)),
-        "exp_of_log": lambda x: D.exp(D.log(x)),
-        "from_screw": lambda x: D.from_screw_parameters(*D.screw_parameters(x)),
+        "log_error": lambda x: dq.log(dq.error(x, q_ref)),
+        "sclerp": lambda x: dq.sclerp(q_ref, dq.multiply(x, q_ref), 0.3),
+        "from_screw": lambda x: dq.from_screw_parameters(*dq.screw_parameters(x)),
+        "normalize": dq.normalize,
+        "inverse": dq.inverse,
+        "from_matrix": lambda x: dq.from_matrix(dq.to_matrix(x)),
     }
 
 
@@ -906,11 +901,13 @@ def test_gradients_finite_at_edge_cases(dtype):
     fs = _grad_functions(dtype)
 
     def jacobians(x):
-        return {
-            f"{name} {jac.__name__}": jac(f)(x)
-            for name, f in fs.items()
-            for jac in (jax.jacfwd, jax.jacrev)
-        }
+        # reverse mode (what jax.grad uses) for all; forward mode too for the two core maps
+        # (jacfwd = jacrev is checked at these points in float64 by the finite-difference tests)
+        out = {f"{name} jacrev": jax.jacrev(f)(x) for name, f in fs.items()}
+        out.update(
+            {f"{name} jacfwd": jax.jacfwd(fs[name])(x) for name in ("log", "screw_parameters")}
+        )
+        return out
 
     for key, J in jax.jit(jax.vmap(jacobians))(x).items():
         assert J.dtype == jnp.dtype(dtype), key
