@@ -1,4 +1,4 @@
-"""The ``dqjax`` command line: ``dqjax sweep`` and ``dqjax figures`` (docs/cli.md).
+"""The ``dqjax`` command line: ``dqjax sweep``, ``dqjax figures``, ``dqjax tune`` (docs/cli.md).
 
     dqjax sweep --trials 2000 --controllers all --gain k_r=0.5,1,2 --out runs/sweep
     dqjax sweep --config sweep.toml --resume
@@ -30,6 +30,7 @@ EXPERIMENTS = (
     "curved_motion",
     "helical",
     "statistical_sweep",
+    "gain_tuning",
 )
 
 
@@ -59,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     from dqjax import __version__
 
     parser.add_argument("--version", action="version", version=f"dqjax {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="{sweep,figures}", parser_class=_Parser)
+    sub = parser.add_subparsers(
+        dest="command", metavar="{sweep,figures,tune}", parser_class=_Parser
+    )
 
     d = _config.SweepConfig()
     sw = sub.add_parser(
@@ -139,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fg.add_argument("--device", choices=_config.DEVICES, default="auto", help="JAX platform")
     fg.add_argument("--no-progress", action="store_true", help="no progress bar")
+    try:  # `dqjax tune` lives with the tuning code (dqjax.tune_cli)
+        from dqjax import tune_cli
+    except ImportError:  # pragma: no cover
+        tune_cli = None
+    if tune_cli is not None:
+        tune_cli.add_parser(sub)
     return parser
 
 
@@ -204,6 +213,7 @@ def _cmd_sweep(args) -> int:
     cfg = _sweep_config(args)
     if args.stop_after_chunks is not None and args.stop_after_chunks < 0:
         raise ConfigError("--stop-after-chunks: expected a non-negative number")
+    sweep.ensure_writable(cfg.out)
     _select_device(cfg.device)
     if cfg.dtype == "float64":
         import jax
@@ -275,14 +285,9 @@ def _cmd_figures(args) -> int:
             raise ConfigError(
                 f"unknown experiment(s) {', '.join(unknown)}; valid: {', '.join(EXPERIMENTS)}"
             )
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise ConfigError(f"output folder {str(out)!r} is not writable: {exc.strerror}") from None
+    from dqjax.sweep import ensure_writable
+
+    out = ensure_writable(args.out)
     _select_device(args.device)
     t0 = time.perf_counter()
     run_experiments(names, out, quick=args.quick, progress=not args.no_progress)
@@ -306,6 +311,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         if args.command == "sweep":
             return _cmd_sweep(args)
+        if args.command == "tune":
+            from dqjax import tune_cli
+
+            return tune_cli.run(args)
         return _cmd_figures(args)
     except _OneLineError as exc:
         if os.environ.get("DQJAX_DEBUG"):

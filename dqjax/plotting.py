@@ -244,12 +244,13 @@ def plot_paths_3d(
     *,
     colors: Mapping[str, str] | None = None,
     title: str | None = None,
+    goal=None,
 ):
     """3-D flange paths (``(T, 3)`` in metres), each with its reference path dashed.
 
-    ``references[label]`` is drawn dashed in the colour of ``paths[label]`` when the label
-    matches; other reference labels are drawn in grey. Start (circle) and goal (cross) of the
-    first path are marked.
+    A reference is drawn dashed in ``colors[label]`` (grey if none is given). The start of the
+    first path (circle) and the goal position ``goal (3,)`` (cross; default: the end of the
+    first reference, else of the first path) are marked.
     """
     references = references or {}
     colors = dict(colors or {})
@@ -265,7 +266,7 @@ def plot_paths_3d(
             r[:, 0],
             r[:, 1],
             r[:, 2],
-            color=colors.get(label.split(" reference")[0], "0.5" if j % 2 == 0 else "0.25"),
+            color=colors.get(label, "0.5" if j % 2 == 0 else "0.25"),
             ls="--",
             lw=1.2,
             label=label,
@@ -273,8 +274,10 @@ def plot_paths_3d(
         pts.append(r)
     if paths:
         first = np.asarray(next(iter(paths.values())))
+        if goal is None:
+            goal = np.asarray(next(iter(references.values())))[-1] if references else first[-1]
         ax.scatter(*first[0], color="k", marker="o", s=25, label="start")
-        ax.scatter(*first[-1], color="k", marker="x", s=35, label="end")
+        ax.scatter(*np.asarray(goal), color="k", marker="x", s=40, label="goal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")

@@ -146,17 +146,28 @@ def _read_chunk(path: Path, expected_rows: int) -> pd.DataFrame | None:
     return table if len(table) == expected_rows else None
 
 
-def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
-    out = Path(cfg.out)
-    stored = out / CONFIG_FILE
+def ensure_writable(folder: str | Path) -> Path:
+    """Create ``folder`` if needed and check that files can be written in it.
+
+    Raises:
+        ConfigError: one line naming the folder and the reason.
+    """
+    out = Path(folder)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / CHUNK_DIR).mkdir(exist_ok=True)
         probe = out / f".write-test-{os.getpid()}"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError(f"output folder {str(out)!r} is not writable: {exc.strerror}") from None
+        reason = exc.strerror or type(exc).__name__
+        raise ConfigError(f"output folder {str(out)!r} is not writable: {reason}") from None
+    return out
+
+
+def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
+    out = ensure_writable(cfg.out)
+    stored = out / CONFIG_FILE
+    (out / CHUNK_DIR).mkdir(exist_ok=True)
     has_chunks = any((out / CHUNK_DIR).glob("chunk-*.parquet"))
     if resume:
         if stored.is_file():
@@ -542,8 +553,10 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
     info = ctx.trial_info.iloc[idx].reset_index(drop=True)
     for name, group in by_controller.items():
         S = len(group)
-        gains = {
-            k: jnp.asarray([g[k] for _, g in group], dtype=cfg.dtype)[:, None] for k in group[0][1]
+        gains = {  # k_all is a label of the tied grid, not a gain the controller reads
+            k: jnp.asarray([g[k] for _, g in group], dtype=cfg.dtype)[:, None]
+            for k in group[0][1]
+            if k != "k_all"
         }
         q0_b = jnp.broadcast_to(jnp.asarray(q0, cfg.dtype), (S, *q0.shape))
         goal_b = jnp.broadcast_to(jnp.asarray(goal, cfg.dtype), (S, *goal.shape))

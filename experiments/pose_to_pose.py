@@ -55,22 +55,26 @@ def random_trials(chain, n: int, seed: int, dtype):
 def gain_study(chain, gains, n_trials, seed, quick):
     """RMS deviation against gain for the proportional and decoupled laws, both plants.
 
-    Full size: each gain runs for 8/k seconds. ``quick``: every gain for 2 s, in one batch
-    (gains of shape ``(G, 1)`` against trials ``(G, N)``), so that it compiles once per plant.
+    Full size: each gain runs for 8/k seconds. ``quick``: the proportional law only, every gain
+    for 2 s in one batch (gains of shape ``(G, 1)`` against trials ``(G, N)``), so that it
+    compiles once per plant.
     """
     import jax.numpy as jnp
 
     from dqjax.rollout import rollout
 
-    q0, goal = random_trials(chain, n_trials, seed + 1, jnp.float32)
+    # quick: float64 and one trial, the shapes of the single-trial runs (one IK compile)
+    q0, goal = random_trials(chain, n_trials, seed + 1, jnp.float64 if quick else jnp.float32)
     if quick:
         blocks = [(list(gains), 2.0)]
+        laws = (("proportional", "rms_dev_screw"),)
     else:
         blocks = [([k], 8.0 / k) for k in gains]
+        laws = (("proportional", "rms_dev_screw"), ("decoupled", "rms_dev_line"))
     rows = []
     for plant in ("ideal", "lag"):
         opts = {"tau": TAU} if plant == "lag" else None
-        for ctrl, metric in (("proportional", "rms_dev_screw"), ("decoupled", "rms_dev_line")):
+        for ctrl, metric in laws:
             for ks, duration in blocks:
                 G = len(ks)
                 k_arr = jnp.asarray(ks, jnp.float32)[:, None]
@@ -180,7 +184,7 @@ def main(argv=None) -> dict:
 
     # Gain study: ideal vs lag plant
     gains = [1.0, 4.0] if args.quick else [0.1, 0.3, 1.0, 3.0, 10.0, 30.0]
-    n_trials = 4 if args.quick else 64
+    n_trials = 1 if args.quick else 64
     study = gain_study(chain, gains, n_trials, args.seed, args.quick)
     _common.write_csv(args.out, "gain_study.csv", study)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=False)
@@ -189,6 +193,8 @@ def main(argv=None) -> dict:
     ):
         for plant, color in (("ideal", "tab:blue"), ("lag", "tab:orange")):
             s = study[(study["controller"] == ctrl) & (study["plant"] == plant)]
+            if s.empty:  # --quick runs the proportional law only
+                continue
             label = "ideal plant" if plant == "ideal" else f"lag plant τ = {TAU * 1e3:.0f} ms"
             ax.plot(s["gain"], s["rms_dev_median_m"] * 1e3, "o-", color=color, label=label)
             ax.fill_between(
@@ -204,7 +210,8 @@ def main(argv=None) -> dict:
         ax.set_ylabel(f"RMS deviation from the {ref} [mm]")
         ax.set_title(f"{ctrl}: median and quartiles over {n_trials} random goals", fontsize=9)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.suptitle("Path deviation against gain: a gain only rescales time without a lag")
     files.append(plotting.savefig(fig, args.out / "deviation_vs_gain.png"))
 

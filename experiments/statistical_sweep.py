@@ -4,7 +4,8 @@ Full size: 10,000 random screw goals (``dqjax.trials.screw_goals``: angle 0.1–
 translation 0–0.1 m, axis within 0.1 m of the flange) × every registered controller × a tied gain
 grid k_all ∈ {1, 3, 10} (k_r = k_t = k), on the first-order-lag plant (τ = 20 ms) where the gain
 changes the path, for 8 s at the paper's 970 Hz. It runs through ``dqjax.sweep`` (chunked and
-resumable: ``--resume``). ``--quick``: 6 trials, two controllers, two gains, 0.2 s.
+resumable: ``--resume``). ``--quick``: 6 trials (random-configuration goals, which need no IK
+check), two controllers, two gains, 0.2 s.
 
 Written to ``--out``: everything ``dqjax sweep`` writes (``results.parquet``, ``summary.csv``,
 ``config.json``, ``chunks/``, ``figures/*.png``) plus ``summary_table.txt`` (the printed table)
@@ -50,7 +51,7 @@ def main(argv=None) -> dict:
             "plant": args.plant,
             "tau": 0.02,
             "trials": trials,
-            "goal": "screw",
+            "goal": "configuration" if quick else "screw",  # quick: no IK compile
             "duration": args.duration or (0.2 if quick else 8.0),
             "chunk_size": min(args.chunk_size, trials),
             "dtype": "float32",

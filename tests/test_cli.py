@@ -166,3 +166,19 @@ def test_config_dataclass_matches_the_cli_options():
     sweep_parser = parser._subparsers._group_actions[0].choices["sweep"]
     dests = {a.dest for a in sweep_parser._actions}
     assert set(config.FIELDS) - {"gains"} <= dests
+
+
+def test_tied_gain_grid_runs(tmp_path, capsys):
+    """`--gain k_all=...` reaches every controller as its own gains (k_r, k_t or k)."""
+    argv = ["sweep", *TINY, "--out", str(tmp_path), "--gain", "k_all=1,3", "--no-figures"]
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    table = pd.read_parquet(tmp_path / "results.parquet")
+    assert len(table) == 5 * 2 * 2
+    assert (table["k_r"] == table["k_all"]).all() and (table["k_t"] == table["k_all"]).all()
+    # a larger gain converges faster on the ideal plant (time rescaled): the error at the end of
+    # the same horizon is smaller for every trial
+    wide = table.pivot_table(
+        index=["controller", "trial"], columns="k_all", values="final_err_norm"
+    )
+    assert (wide[3.0] < wide[1.0]).all()

@@ -64,7 +64,7 @@ def test_pose_to_pose(tmp_path):
     assert names == {"errors.png", "paths.png", "deviation.png", "deviation_vs_gain.png"}
     study = pd.read_csv(out / "gain_study.csv")
     assert set(study["plant"]) == {"ideal", "lag"}
-    assert set(study["controller"]) == {"proportional", "decoupled"}
+    assert set(study["controller"]) == {"proportional"}  # --quick: the proportional law only
     assert np.isfinite(study["rms_dev_median_m"]).all()
     assert len(pd.read_csv(out / "metrics.csv")) == 3
 
@@ -99,6 +99,11 @@ def test_statistical_sweep(tmp_path):
     assert len(table) == 6 * 2 * 2  # trials × controllers × gains
     assert set(table["k_all"]) == {1.0, 4.0}
     assert (out / "deviation_vs_gain.png").is_file()
+
+
+def test_gain_tuning(tmp_path):
+    out, res = _run("gain_tuning", tmp_path)
+    assert (out / "summary.json").is_file()
 
 
 def test_dqjax_figures_runs_a_selection(tmp_path, capsys):
