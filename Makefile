@@ -22,7 +22,7 @@ lint: $(STAMP)
 	$(PY) -m ruff format --check dqjax tests benchmarks experiments
 
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 format: $(STAMP)
 	$(PY) -m ruff format dqjax tests benchmarks experiments
