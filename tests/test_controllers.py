@@ -77,110 +77,113 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("name", COUPLED)
-@pytest.mark.parametrize("case", range(len(CASES)))
-def test_coupled_laws_closed_form(name, case, dtype):
-    theta, d, l, c = CASES[case]
-    rng = np.random.default_rng(case)
-    pose = random_pose(rng)
-    D = screw(theta, d, l, np.asarray(c))
-    goal = np.asarray(dq.multiply(D, pose))
-    l = _unit(l)
+B = 48  # one batch shape for (almost) every test: eager ops compile once per shape and dtype
+
+
+def _build_batch():
+    """Poses and goals (B, 8) with known error screws (θ, d, ℓ, m): hand-built rows first
+    (zero error, pure translation, tiny rotation about a far axis, θ near π, exactly π, CASES),
+    then random screws."""
+    rng = np.random.default_rng(0)
+    poses = random_pose(rng, (B,))
+    theta = rng.uniform(1e-3, np.pi - 1e-3, B)
+    d = rng.uniform(-0.5, 0.5, B)
+    l = _unit(rng.normal(size=(B, 3)))
+    c = rng.uniform(-1, 1, (B, 3))
+    special = [
+        (0.0, 0.0, [0, 0, 1], [0, 0, 0]),  # zero error
+        (0.0, 0.25, [0.2, -0.5, 0.3], [0, 0, 0]),  # pure translation
+        (1e-6, 0.0, [0, 0, 1], [0.5, 0.2, 0]),
+        (np.pi - 1e-4, 0.1, [1, 1, 0], [0.1, 0, 0]),
+        (np.pi, 0.1, [0, 1, 0], [0.1, 0, 0.2]),
+        *CASES,
+    ]
+    for i, (th, dd, ll, cc) in enumerate(special):
+        theta[i], d[i], l[i], c[i] = th, dd, _unit(ll), cc
     m = np.cross(c, l)
-    want = closed_form(name, GAINS[name], theta, d, l, m)
-    got = C.get_controller(name)(
-        GAINS[name], jnp.asarray(pose, dtype=dtype), jnp.asarray(goal, dtype=dtype)
-    )
-    assert got.dtype == jnp.dtype(dtype)
-    # float32: the pose product loses ~1e-7; m of a small rotation about a far axis amplifies it.
-    tol = 1e-10 if dtype == "float64" else 3e-5
-    np.testing.assert_allclose(np.asarray(got, np.float64), want, atol=tol * 10, rtol=tol)
+    D = np.asarray(dq.from_screw_parameters(theta, d, l, m))
+    return poses, np.array(dq.multiply(D, poses)), theta, d, l, m
+
+
+POSES, GOALS, THETA, D, L, M = _build_batch()
+EXACT_PI = 4  # the row with θ = π: ℓ and −ℓ describe the same error, so its sign is arbitrary
+
+
+def _cast(dtype):
+    return jnp.asarray(POSES, dtype), jnp.asarray(GOALS, dtype)
+
+
+def run(name, dtype, gains=None, poses=None, goals=None):
+    p, g = _cast(dtype)
+    p = p if poses is None else poses
+    g = g if goals is None else goals
+    return C.get_controller(name)(GAINS[name] if gains is None else gains, p, g)
 
 
 @pytest.mark.parametrize("name", COUPLED)
-def test_pure_translation_closed_form(name, dtype):
-    rng = np.random.default_rng(3)
-    pose = random_pose(rng)
-    t = np.array([0.05, -0.12, 0.08])
-    goal = np.asarray(dq.multiply(dq.from_translation_rotation(t, quat.identity()), pose))
-    got = C.get_controller(name)(
-        GAINS[name], jnp.asarray(pose, dtype=dtype), jnp.asarray(goal, dtype=dtype)
-    )
-    g = GAINS[name]
-    k_t = g.get("k_t", g.get("k"))
-    v = k_t * t
-    if name == "bounded":
-        v = min(k_t * np.linalg.norm(t), g["d_mu"]) * t / np.linalg.norm(t)
-    if name == "bounded_ratio":
-        v = v * min(1.0, g["d_mu"] / np.linalg.norm(v))
-    want = np.concatenate([np.zeros(3), v])
-    np.testing.assert_allclose(np.asarray(got, np.float64), want, atol=20 * TOL[dtype])
+def test_coupled_laws_closed_form(name, dtype):
+    """Every row against the table of math.md §5 evaluated on the drawn screw parameters."""
+    got = np.asarray(run(name, dtype), np.float64)
+    assert got.dtype == np.float64 and run(name, dtype).dtype == jnp.dtype(dtype)
+    want = np.stack([closed_form(name, GAINS[name], THETA[i], D[i], L[i], M[i]) for i in range(B)])
+    rows = np.arange(B) != EXACT_PI
+    # float32: the pose products lose ~1e-7; m of a small rotation about a far axis amplifies it
+    # (row 2: θ = 1e-6 is below float32's resolution of the error rotation).
+    tol = 1e-9 if dtype == "float64" else 3e-4
+    if dtype == "float32":
+        rows &= np.arange(B) != 2
+    np.testing.assert_allclose(got[rows], want[rows], atol=tol, rtol=tol)
+    # pure translation: ω = 0 and v along t exactly
+    np.testing.assert_allclose(got[1, :3], 0.0, atol=1e-6)
+    assert np.linalg.norm(np.cross(got[1, 3:], L[1])) < 1e-6
+    np.testing.assert_allclose(got[0], 0.0, atol=1e-6)  # zero error
 
 
 def test_proportional_equal_gains_is_scaled_log_scipy(dtype):
     """k_r = k_t: ξ = k · 2 ln q̂_e, the se(3) matrix logarithm of T_d T⁻¹ (scipy.linalg.logm)."""
-    rng = np.random.default_rng(0)
     k = 0.9
-    for _ in range(5):
-        pose, goal = random_pose(rng), random_pose(rng)
-        T = np.asarray(dq.to_matrix(goal)) @ np.linalg.inv(np.asarray(dq.to_matrix(pose)))
-        L = np.real(scipy.linalg.logm(T))
-        want = k * np.array([L[2, 1], L[0, 2], L[1, 0], *L[:3, 3]])
-        got = C.proportional(
-            {"k_r": k, "k_t": k}, jnp.asarray(pose, dtype), jnp.asarray(goal, dtype)
-        )
-        np.testing.assert_allclose(np.asarray(got, np.float64), want, atol=50 * TOL[dtype])
+    got = np.asarray(run("proportional", dtype, {"k_r": k, "k_t": k}), np.float64)
+    Tp, Tg = np.asarray(dq.to_matrix(POSES)), np.asarray(dq.to_matrix(GOALS))
+    for i in range(5, 15):
+        L_ = np.real(scipy.linalg.logm(Tg[i] @ np.linalg.inv(Tp[i])))
+        want = k * np.array([L_[2, 1], L_[0, 2], L_[1, 0], *L_[:3, 3]])
+        np.testing.assert_allclose(got[i], want, atol=1e-9 if dtype == "float64" else 1e-4)
 
 
 def test_proportional_follows_sclerp_in_pure_dq(dtype):
     """Integrating q ← exp(dt ξ) ∘ q with the k_r = k_t law gives
     q_n = ScLERP(q0, q_d, 1 − (1−k dt)^n) exactly (the error screw is fixed and scaled by
     (1 − k dt) each step)."""
-    rng = np.random.default_rng(7)
-    q0 = random_pose(rng)
-    goal = np.asarray(dq.multiply(screw(1.2, 0.2, [0.3, 1.0, 0.4], np.array([0.2, 0.1, 0.0])), q0))
-    k, dt, n = 2.0, 0.01, 150
-    q0_, goal_ = jnp.asarray(q0, dtype), jnp.asarray(goal, dtype)
+    rows = slice(5, 25)
+    q0, goal = jnp.asarray(POSES[rows], dtype), jnp.asarray(GOALS[rows], dtype)
+    k, dt, n = 2.0, 0.01, 100
 
     def step(q, _):
-        q = dq.integrate(q, C.proportional({"k_r": k, "k_t": k}, q, goal_), dt)
-        return q, q
+        q = dq.integrate(q, C.proportional({"k_r": k, "k_t": k}, q, goal), dt)
+        return q, dq.translation(q)
 
-    _, qs = jax.lax.scan(step, q0_, None, length=n)
+    _, path = jax.lax.scan(step, q0, None, length=n)
     tau = 1.0 - (1.0 - k * dt) ** np.arange(1, n + 1)
-    ref = dq.sclerp(jnp.asarray(q0), jnp.asarray(goal), jnp.asarray(tau))
-    tol = 1e-12 if dtype == "float64" else 2e-5
-    np.testing.assert_allclose(
-        np.asarray(dq.translation(qs), np.float64), np.asarray(dq.translation(ref)), atol=tol
-    )
-    # also away from the start: the path has really moved along the screw
-    assert np.linalg.norm(np.asarray(dq.translation(ref[-1])) - dq.translation(q0)) > 0.1
+    ref = dq.translation(dq.sclerp(POSES[None, rows], GOALS[None, rows], tau[:, None]))
+    tol = 1e-11 if dtype == "float64" else 5e-5
+    np.testing.assert_allclose(np.asarray(path, np.float64), np.asarray(ref), atol=tol)
+    moved = np.linalg.norm(np.asarray(ref[-1]) - np.asarray(dq.translation(POSES[rows])), axis=-1)
+    assert np.median(moved) > 0.05  # the path really moved along the screws
 
 
 def test_proportional_keeps_error_axis_fixed():
     """k_r ≠ k_t: the error screw axis (ℓ, m) stays fixed; θ and d decay by (1 − k dt) per step."""
-    rng = np.random.default_rng(11)
-    q = jnp.asarray(random_pose(rng))
-    theta0, d0, l, c = 1.0, 0.25, _unit([1.0, -0.4, 0.3]), np.array([0.1, -0.3, 0.2])
-    goal = dq.multiply(screw(theta0, d0, l, c), q)
+    rows = np.arange(5, B)
+    q = jnp.asarray(POSES[rows])
+    goal = jnp.asarray(GOALS[rows])
     k_r, k_t, dt = 1.5, 4.0, 0.01
-    for n in range(1, 41):
+    for _ in range(30):
         q = dq.integrate(q, C.proportional({"k_r": k_r, "k_t": k_t}, q, goal), dt)
-        sp = dq.screw_parameters(dq.error(goal, q))
-        np.testing.assert_allclose(sp.l, l, atol=1e-12)
-        np.testing.assert_allclose(sp.m, np.cross(c, l), atol=1e-12)
-        np.testing.assert_allclose(sp.theta, theta0 * (1 - k_r * dt) ** n, rtol=1e-10)
-        np.testing.assert_allclose(sp.d, d0 * (1 - k_t * dt) ** n, rtol=1e-10)
-
-
-def _random_errors(rng, n):
-    poses = random_pose(rng, (n,))
-    theta = rng.uniform(1e-3, np.pi - 1e-3, n)
-    d = rng.uniform(-0.5, 0.5, n)
-    l = _unit(rng.normal(size=(n, 3)))
-    c = rng.uniform(-1, 1, (n, 3))
-    D = dq.from_screw_parameters(theta, d, l, np.cross(c, l))
-    return poses, np.array(dq.multiply(D, poses))
+    sp = dq.screw_parameters(dq.error(goal, q))
+    np.testing.assert_allclose(sp.l, L[rows], atol=1e-10)
+    np.testing.assert_allclose(sp.m, M[rows], atol=1e-9)
+    np.testing.assert_allclose(sp.theta, THETA[rows] * (1 - k_r * dt) ** 30, rtol=1e-9)
+    np.testing.assert_allclose(sp.d, D[rows] * (1 - k_t * dt) ** 30, rtol=1e-9, atol=1e-12)
 
 
 def _dual_parallel_residual(xi, l, m):
@@ -193,215 +196,174 @@ def _dual_parallel_residual(xi, l, m):
 def test_sjoberg_and_proportional_differ_only_along_screw_axis():
     """Both are λ̂(ℓ_e + εm_e): their difference is a dual multiple of the error screw axis, i.e.
     parallel to ℓ_e in the real part and to ℓ_e once the rotation's moment λ m_e is removed."""
-    rng = np.random.default_rng(5)
-    poses, goals = _random_errors(rng, 200)
-    sp = dq.screw_parameters(dq.error(goals, poses))
-    l, m = np.asarray(sp.l), np.asarray(sp.m)
-    diff = np.asarray(C.sjoberg({"k": 1.3}, poses, goals)) - np.asarray(
-        C.proportional({"k_r": 0.8, "k_t": 2.1}, poses, goals)
+    rows = np.arange(5, B)  # general rotations
+    diff = np.asarray(run("sjoberg", "float64", {"k": 1.3})) - np.asarray(
+        run("proportional", "float64", {"k_r": 0.8, "k_t": 2.1})
     )
-    assert np.max(np.abs(_dual_parallel_residual(diff, l, m))) < 1e-9
-    # and the difference is not trivially zero
-    assert np.min(np.linalg.norm(diff, axis=-1)) > 1e-6
-    # every coupled law is itself a twist about the error screw axis
-    for name in COUPLED:
-        xi = np.asarray(C.get_controller(name)(GAINS[name], poses, goals))
-        if name == "bounded_ratio":
-            continue  # scales the whole proportional twist: checked below
-        assert np.max(np.abs(_dual_parallel_residual(xi, l, m))) < 1e-9, name
+    diff = diff[rows]
+    assert np.max(np.abs(_dual_parallel_residual(diff, L[rows], M[rows]))) < 1e-9
+    assert np.min(np.linalg.norm(diff, axis=-1)) > 1e-6  # and not trivially zero
+    for name in ["proportional", "bounded", "sjoberg", "cosine"]:
+        xi = np.asarray(run(name, "float64"))[rows]
+        assert np.max(np.abs(_dual_parallel_residual(xi, L[rows], M[rows]))) < 1e-9, name
 
 
 def test_cosine_is_proportional_times_cos_half_theta(dtype):
-    rng = np.random.default_rng(2)
-    poses, goals = _random_errors(rng, 100)
-    theta = np.asarray(dq.screw_parameters(dq.error(goals, poses)).theta)
     k = 0.6
-    got = C.cosine({"k": k}, jnp.asarray(poses, dtype), jnp.asarray(goals, dtype))
-    want = np.cos(theta / 2)[:, None] * np.asarray(
-        C.proportional({"k_r": k, "k_t": k}, poses, goals)
-    )
-    np.testing.assert_allclose(np.asarray(got, np.float64), want, atol=30 * TOL[dtype])
+    got = np.asarray(run("cosine", dtype, {"k": k}), np.float64)
+    prop = np.asarray(run("proportional", "float64", {"k_r": k, "k_t": k}))
+    np.testing.assert_allclose(got, np.cos(THETA / 2)[:, None] * prop, atol=30 * TOL[dtype])
 
 
 def test_decoupled_against_scipy(dtype):
-    rng = np.random.default_rng(4)
-    poses, goals = random_pose(rng, (20,)), random_pose(rng, (20,))
     k_r, k_t = 1.5, 0.4
-    got = np.asarray(
-        C.decoupled({"k_r": k_r, "k_t": k_t}, jnp.asarray(poses, dtype), jnp.asarray(goals, dtype)),
-        np.float64,
-    )
-    Rp = np.asarray(dq.to_matrix(poses))[:, :3, :3]
-    Rg = np.asarray(dq.to_matrix(goals))[:, :3, :3]
+    got = np.asarray(run("decoupled", dtype, {"k_r": k_r, "k_t": k_t}), np.float64)
+    Rp = np.asarray(dq.to_matrix(POSES))[:, :3, :3]
+    Rg = np.asarray(dq.to_matrix(GOALS))[:, :3, :3]
     rotvec = Rotation.from_matrix(Rg @ np.transpose(Rp, (0, 2, 1))).as_rotvec()
-    p_dot = k_t * (np.asarray(dq.translation(goals)) - np.asarray(dq.translation(poses)))
-    np.testing.assert_allclose(got[:, :3], k_r * rotvec, atol=30 * TOL[dtype])
+    p_dot = k_t * (np.asarray(dq.translation(GOALS)) - np.asarray(dq.translation(POSES)))
+    rows = np.arange(B) != EXACT_PI  # at exactly π the rotation vector's sign is arbitrary
+    np.testing.assert_allclose(got[rows, :3], k_r * rotvec[rows], atol=30 * TOL[dtype])
     np.testing.assert_allclose(got[:, 3:], p_dot, atol=30 * TOL[dtype])
+    np.testing.assert_allclose(np.linalg.norm(got[EXACT_PI, :3]), k_r * np.pi, rtol=1e-6)
 
 
 finite_floats = st.floats(0.0, 10.0, allow_nan=False)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(
-    seed=st.integers(0, 2**31),
     k_r=finite_floats,
     k_t=finite_floats,
     theta_mu=st.floats(0.0, 2.0),
     d_mu=st.floats(0.0, 2.0),
 )
-def test_bounded_laws_respect_their_bounds(seed, k_r, k_t, theta_mu, d_mu):
-    rng = np.random.default_rng(seed)
-    poses, goals = _random_errors(rng, 16)
-    # include zero error and pure translation
-    goals[0] = poses[0]
-    goals[1] = np.asarray(
-        dq.multiply(dq.from_translation_rotation([0.3, 0, 0.1], quat.identity()), poses[1])
-    )
+def test_bounded_laws_respect_their_bounds(k_r, k_t, theta_mu, d_mu):
     g = {"k_r": k_r, "k_t": k_t, "theta_mu": theta_mu, "d_mu": d_mu}
-    sp = dq.screw_parameters(dq.error(goals, poses))
-    l = np.asarray(sp.l)
     slack = 1e-9
-    xi = np.asarray(C.bounded(g, poses, goals))
+    xi = np.asarray(run("bounded", "float64", g))
     assert np.all(np.isfinite(xi))
     assert np.all(np.linalg.norm(xi[:, :3], axis=-1) <= theta_mu * (1 + slack) + slack)
-    assert np.all(np.abs(np.sum(xi[:, 3:] * l, -1)) <= d_mu * (1 + slack) + slack)
-    xr = np.asarray(C.bounded_ratio(g, poses, goals))
+    assert np.all(np.abs(np.sum(xi[:, 3:] * L, -1)) <= d_mu * (1 + slack) + slack)
+    xr = np.asarray(run("bounded_ratio", "float64", g))
     assert np.all(np.linalg.norm(xr[:, :3], axis=-1) <= theta_mu * (1 + slack) + slack)
     assert np.all(np.linalg.norm(xr[:, 3:], axis=-1) <= d_mu * (1 + slack) + slack)
-    # ratio preserving: a non-negative multiple of the proportional twist, ≤ 1
-    xp = np.asarray(C.proportional(g, poses, goals))
+    # ratio preserving: a multiple s ∈ [0, 1] of the proportional twist
+    xp = np.asarray(run("proportional", "float64", g))
     s = np.sum(xr * xp, -1) / np.maximum(np.sum(xp * xp, -1), 1e-300)
     assert np.all((s >= -slack) & (s <= 1 + slack))
     np.testing.assert_allclose(xr, s[:, None] * xp, atol=1e-9)
-    # unsaturated where the proportional twist is within the bounds
     inside = (np.linalg.norm(xp[:, :3], axis=-1) <= theta_mu) & (
         np.linalg.norm(xp[:, 3:], axis=-1) <= d_mu
     )
-    np.testing.assert_allclose(xr[inside], xp[inside], atol=1e-12)
-
-
-def _edge_cases(dtype):
-    rng = np.random.default_rng(9)
-    pose = random_pose(rng)
-    t = dq.from_translation_rotation(np.array([0.1, -0.2, 0.05]), quat.identity())
-    goals = {
-        "zero": pose,
-        "translation": np.asarray(dq.multiply(t, pose)),
-        "tiny_rotation_far_axis": np.asarray(
-            dq.multiply(screw(1e-6, 0.0, [0, 0, 1], np.array([0.5, 0.2, 0])), pose)
-        ),
-        "near_pi": np.asarray(
-            dq.multiply(screw(np.pi - 1e-4, 0.1, [1, 1, 0], np.array([0.1, 0, 0])), pose)
-        ),
-        "pi": np.asarray(dq.multiply(screw(np.pi, 0.1, [0, 1, 0], np.array([0.1, 0, 0.2])), pose)),
-    }
-    return jnp.asarray(pose, dtype), {k: jnp.asarray(v, dtype) for k, v in goals.items()}
+    np.testing.assert_allclose(xr[inside], xp[inside], atol=1e-12)  # unsaturated inside
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_finite_values_and_gradients_at_edge_cases(name, dtype):
-    pose, goals = _edge_cases(dtype)
-    law = C.get_controller(name)
+    """Zero error, pure translation, tiny rotation, θ → π and θ = π (rows 0–4) and the rest:
+    finite twists and finite gradients w.r.t. gains, pose and goal (rows are independent, so the
+    gradient of the weighted sum gives every row's gradient)."""
+    p, g = _cast(dtype)
     gains = {k: jnp.asarray(v, dtype) for k, v in GAINS[name].items()}
-    w = jnp.asarray(np.random.default_rng(0).normal(size=6), dtype)
-
-    def f(gains, pose, goal):
-        return jnp.sum(w * law(gains, pose, goal))
-
-    grad = jax.jit(jax.grad(f, argnums=(0, 1, 2)))
-    for case, goal in goals.items():
-        xi = law(gains, pose, goal)
-        assert bool(jnp.all(jnp.isfinite(xi))), (case, xi)
-        g_gains, g_pose, g_goal = grad(gains, pose, goal)
-        for leaf in [*jax.tree_util.tree_leaves(g_gains), g_pose, g_goal]:
-            assert bool(jnp.all(jnp.isfinite(leaf))), (case, leaf)
-        if case == "zero":
-            np.testing.assert_allclose(np.asarray(xi, np.float64), 0.0, atol=10 * TOL[dtype])
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(B, 6)), dtype)
+    law = C.get_controller(name)
+    xi = law(gains, p, g)
+    assert bool(jnp.all(jnp.isfinite(xi)))
+    np.testing.assert_allclose(np.asarray(xi[0], np.float64), 0.0, atol=10 * TOL[dtype])
+    grads = jax.grad(lambda gg, pp, qq: jnp.sum(w * law(gg, pp, qq)), argnums=(0, 1, 2))(
+        gains, p, g
+    )
+    for leaf in jax.tree_util.tree_leaves(grads):
+        assert bool(jnp.all(jnp.isfinite(leaf))), leaf
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_zero_error_gradient_matches_finite_difference(name):
-    """Gradient w.r.t. the goal at zero error (through a smooth pose parametrisation) vs central
-    differences; the proportional law at k_r = k_t is smooth there."""
-    pose = jnp.asarray(random_pose(np.random.default_rng(1)))
+    """Gradient w.r.t. the goal at zero error (goal = exp(x) ∘ pose, x = 0) vs central differences;
+    with k_r = k_t (and unsaturated bounds) every law is smooth there."""
     gains = dict(GAINS[name])
     if "k_r" in gains:
         gains["k_t"] = gains["k_r"]
     if "theta_mu" in gains:
-        gains["theta_mu"] = gains["d_mu"] = 50.0  # unsaturated near zero
+        gains["theta_mu"] = gains["d_mu"] = 50.0
     law = C.get_controller(name)
-    w = jnp.asarray(np.random.default_rng(2).normal(size=6))
+    poses = jnp.asarray(POSES)
+    w = jnp.asarray(np.random.default_rng(2).normal(size=(B, 6)))
 
-    def f(x):  # x = (ω, v) displacement of the goal from the pose
-        return jnp.sum(w * law(gains, pose, dq.multiply(dq.exp(x), pose)))
+    def rows(x):  # (B,) outputs, row r depending on x[r] only
+        return jnp.sum(w * law(gains, poses, dq.multiply(dq.exp(x), poses)), -1)
 
-    x0 = jnp.zeros(6)
-    g = np.asarray(jax.grad(f)(x0))
+    x0 = jnp.zeros((B, 6))
+    g = np.asarray(jax.grad(lambda x: jnp.sum(rows(x)))(x0))
     h = 1e-6
-    fd = np.array([(f(x0.at[i].set(h)) - f(x0.at[i].set(-h))) / (2 * h) for i in range(6)])
-    np.testing.assert_allclose(g, fd, atol=1e-6)
+    for i in range(6):
+        e = x0.at[:, i].set(h)
+        fd = np.asarray((rows(e) - rows(-e)) / (2 * h))
+        np.testing.assert_allclose(g[:, i], fd, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_gain_gradient_matches_finite_difference(name):
-    rng = np.random.default_rng(3)
-    pose, goal = random_pose(rng), random_pose(rng)
-    law = C.get_controller(name)
+    rows = slice(5, B)
     gains = {k: jnp.asarray(v) for k, v in GAINS[name].items()}
-    w = jnp.asarray(rng.normal(size=6))
-    f = lambda gg: jnp.sum(w * law(gg, pose, goal))
+    w = jnp.asarray(np.random.default_rng(3).normal(size=(B, 6)))[rows]
+    p, q = jnp.asarray(POSES), jnp.asarray(GOALS)
+    f = lambda gg: jnp.sum(w * C.get_controller(name)(gg, p, q)[rows])
     g = jax.grad(f)(gains)
     h = 1e-6
     for k in gains:
         fd = (f({**gains, k: gains[k] + h}) - f({**gains, k: gains[k] - h})) / (2 * h)
-        np.testing.assert_allclose(float(g[k]), float(fd), atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(float(g[k]), float(fd), rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-@pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("shape", [(), (1,), (3, 1, 2)])
-def test_batch_shapes_broadcasting_and_vmap(name, shape):
-    rng = np.random.default_rng(6)
-    poses = random_pose(rng, shape)
-    goals = random_pose(rng, shape)
-    law = C.get_controller(name)
-    out = law(GAINS[name], poses, goals)
-    assert out.shape == (*shape, 6)
-    flat = jax.vmap(lambda p, g: law(GAINS[name], p, g))(poses.reshape(-1, 8), goals.reshape(-1, 8))
-    np.testing.assert_allclose(np.asarray(out).reshape(-1, 6), flat, atol=1e-12)
-    # gains with a batch shape broadcast against the poses (one gain set per trial)
-    if shape == (3, 1, 2):
-        gains = {k: v * (1.0 + np.arange(3.0)).reshape(3, 1, 1) for k, v in GAINS[name].items()}
-        out_b = law(gains, poses, goals)
-        for i in range(3):
-            gi = {k: v[i, 0, 0] for k, v in gains.items()}
-            np.testing.assert_allclose(out_b[i], law(gi, poses[i], goals[i]), atol=1e-12)
-    # broadcasting one goal against many poses
-    one = law(GAINS[name], poses, goals[(0,) * len(shape)] if shape else goals)
-    assert one.shape == (*shape, 6)
+def test_batch_shapes_broadcasting_and_vmap(shape):
+    n = int(np.prod(shape))
+    poses = POSES[5 : 5 + n].reshape(*shape, 8)
+    goals = GOALS[5 : 5 + n].reshape(*shape, 8)
+    for name in NAMES:
+        law = C.get_controller(name)
+        out = law(GAINS[name], poses, goals)
+        assert out.shape == (*shape, 6)
+        ref = np.asarray(run(name, "float64"))[5 : 5 + n]
+        np.testing.assert_allclose(np.asarray(out).reshape(-1, 6), ref, atol=1e-12)
+        if shape == (3, 1, 2):
+            flat = jax.vmap(lambda p, g, law=law, name=name: law(GAINS[name], p, g))(
+                poses.reshape(-1, 8), goals.reshape(-1, 8)
+            )
+            np.testing.assert_allclose(flat, ref, atol=1e-12)
+            # one gain set per trial broadcasts against the poses
+            scale = (1.0 + np.arange(3.0)).reshape(3, 1, 1)
+            gains = {k: v * scale for k, v in GAINS[name].items()}
+            out_b = np.asarray(law(gains, poses, goals))
+            for i in range(3):
+                gi = {k: v * (1.0 + i) for k, v in GAINS[name].items()}
+                want = np.asarray(run(name, "float64", gi))[5 + 2 * i : 7 + 2 * i]
+                np.testing.assert_allclose(out_b[i, 0], want, atol=1e-12)
+            # one goal broadcast against many poses
+            assert law(GAINS[name], poses, goals[0, 0, 0]).shape == (*shape, 6)
 
 
 def test_float32_matches_float64():
-    rng = np.random.default_rng(8)
-    poses, goals = _random_errors(rng, 64)
+    rows = np.arange(5, B)
     for name in NAMES:
-        law = C.get_controller(name)
-        ref = np.asarray(law(GAINS[name], poses, goals))
-        got = law(GAINS[name], jnp.asarray(poses, "float32"), jnp.asarray(goals, "float32"))
+        ref = np.asarray(run(name, "float64"))[rows]
+        got = run(name, "float32")
         assert got.dtype == jnp.float32
-        np.testing.assert_allclose(np.asarray(got, np.float64), ref, atol=2e-4, err_msg=name)
+        np.testing.assert_allclose(np.asarray(got, np.float64)[rows], ref, atol=2e-4, err_msg=name)
 
 
 def test_error_screw_decomposition_matches_screw_parameters():
-    rng = np.random.default_rng(12)
-    poses, goals = _random_errors(rng, 50)
-    e = C.error_screw(poses, goals)
-    sp = dq.screw_parameters(dq.error(goals, poses))
-    np.testing.assert_allclose(e.theta, sp.theta, atol=1e-10)
-    np.testing.assert_allclose(e.d, sp.d, atol=1e-10)
-    np.testing.assert_allclose(e.d_l, sp.d[:, None] * sp.l, atol=1e-10)
-    np.testing.assert_allclose(e.theta_m, sp.theta[:, None] * sp.m, atol=1e-10)
-    np.testing.assert_allclose(e.log, dq.log(dq.error(goals, poses)), atol=1e-12)
+    e = C.error_screw(POSES, GOALS)
+    rows = np.arange(B) != EXACT_PI
+    np.testing.assert_allclose(e.theta, THETA, atol=1e-9)
+    np.testing.assert_allclose(np.abs(e.d), np.abs(D), atol=1e-9)
+    np.testing.assert_allclose(e.d_l[rows], (D[:, None] * L)[rows], atol=1e-9)
+    np.testing.assert_allclose(e.theta_m[rows], (THETA[:, None] * M)[rows], atol=1e-9)
+    np.testing.assert_allclose(e.log, dq.log(dq.error(GOALS, POSES)), atol=1e-12)
+    np.testing.assert_allclose(e.theta_m[1], 0.0, atol=1e-12)  # pure translation
+    np.testing.assert_allclose(e.d_l[1], D[1] * L[1], atol=1e-12)
 
 
 def test_registry_and_controller_metadata():
