@@ -79,16 +79,19 @@ def main(argv=None) -> dict:
     dur_b = 2.0 if quick else 45.0
     samples = 97 if quick else 800
 
+    # --quick: gain 5 instead of 1, so that the 2 s run gets past the first goal (no recompile)
+    unbounded = (UNBOUNDED[0], {"k_r": 5.0, "k_t": 5.0}) if quick else UNBOUNDED
+    k_ub = unbounded[1]["k_r"]
     recs = {}
     recs["direct (no intermediate goal)"] = _common.record(
-        chain, *UNBOUNDED, q0, goal, duration=dur_ub, samples=samples
+        chain, *unbounded, q0, goal, duration=dur_ub, samples=samples
     )
     for label, fn in (
         ("rotation-start", goals.rotation_start),
         ("rotation-end", goals.rotation_end),
     ):
         seq = fn(pose0, goal, R_ADD)
-        recs[label] = _common.record(chain, *UNBOUNDED, q0, seq, duration=dur_ub, samples=samples)
+        recs[label] = _common.record(chain, *unbounded, q0, seq, duration=dur_ub, samples=samples)
     # both tilts in one batch: q0 (2, 7), goal sequences (2, 3, 8)
     tilts = jnp.asarray(list(TILTS.values()), jnp.float64)
     seqs = goals.smooth_transition(
@@ -105,8 +108,8 @@ def main(argv=None) -> dict:
         rows.append(
             {
                 "run": label,
-                "controller": UNBOUNDED[0],
-                **UNBOUNDED[1],
+                "controller": unbounded[0],
+                **unbounded[1],
                 "max_across_m": float(np.max(np.abs(across))),
                 "max_rot_err_rad": float(np.max(rec.rot_err)),
                 **m,
@@ -156,7 +159,7 @@ def main(argv=None) -> dict:
     ax_p.set_aspect("equal", adjustable="datalim")
     ax_p.set_xlabel("along p_d − p_0 [m]")
     ax_p.set_ylabel("across, towards n × u [m]")
-    ax_p.set_title("Flange path in the plane of motion, proportional law k = 1 (Fig. 8)")
+    ax_p.set_title(f"Flange path in the plane of motion, proportional law k = {k_ub:g} (Fig. 8)")
     ax_p.grid(alpha=0.3)
     ax_p.legend(fontsize=8)
     plotting.plot_error_norms(

@@ -2,11 +2,10 @@
 
 One random screw goal (seeded) is reached by the unbounded coupled law (proportional, eq. 31) and
 the decoupled law at gain 0.1 (UB), and by the bounded coupled law (33/34) at gain 5 with bounds
-0.1 rad/s and 0.1 m/s (B), as in the paper. Then a gain study: the RMS deviation of the
+0.1 rad/s and 0.1 m/s (B), as in the paper. Then a gain study: the deviation of the
 proportional law from its screw path and of the decoupled law from its straight line, against
 the gain, over a batch of random screw goals, on the ideal plant and on a first-order
-joint-velocity lag (τ = 20 ms). Each gain runs for the same number of time constants
-(duration = 8/k), so the RMS averages comparable parts of the motion.
+joint-velocity lag (τ = 20 ms); see :func:`gain_study`.
 
 Written to ``--out``: ``errors.png`` (Fig. 5), ``paths.png`` (Fig. 6), ``deviation.png``
 (Fig. 7), ``deviation_vs_gain.png``, ``metrics.csv`` (the three runs), ``gain_study.csv`` (one
@@ -53,64 +52,64 @@ def random_trials(chain, n: int, seed: int, dtype):
 
 
 def gain_study(chain, gains, n_trials, seed, quick):
-    """RMS deviation against gain for the proportional and decoupled laws, both plants.
+    """Path deviation against gain for the proportional and decoupled laws, both plants.
 
-    Full size: each gain runs for 8/k seconds. ``quick``: the proportional law only, every gain
-    for 2 s in one batch (gains of shape ``(G, 1)`` against trials ``(G, N)``), so that it
-    compiles once per plant.
+    All gains run in one batch (gains of shape ``(G, 1)`` against trials ``(G, N)``, one compile
+    per law and plant) for ``8/min(gains)`` seconds (2 s with ``quick``), so every gain gets at
+    least eight time constants. The maximum deviation does not depend on how long a trial runs
+    after it has converged, so it is the number compared across gains; the RMS (averaged over the
+    whole run) is reported as well. ``quick`` runs the proportional law only, in float64 on one
+    trial (the shapes of the single-trial runs: one IK compile).
     """
     import jax.numpy as jnp
 
     from dqjax.rollout import rollout
 
-    # quick: float64 and one trial, the shapes of the single-trial runs (one IK compile)
     q0, goal = random_trials(chain, n_trials, seed + 1, jnp.float64 if quick else jnp.float32)
-    if quick:
-        blocks = [(list(gains), 2.0)]
-        laws = (("proportional", "rms_dev_screw"),)
-    else:
-        blocks = [([k], 8.0 / k) for k in gains]
-        laws = (("proportional", "rms_dev_screw"), ("decoupled", "rms_dev_line"))
+    duration = 2.0 if quick else 8.0 / min(gains)
+    laws = [("proportional", "screw"), ("decoupled", "line")][: 1 if quick else 2]
+    G = len(gains)
+    k_arr = jnp.asarray(gains, q0.dtype)[:, None]
     rows = []
     for plant in ("ideal", "lag"):
         opts = {"tau": TAU} if plant == "lag" else None
-        for ctrl, metric in laws:
-            for ks, duration in blocks:
-                G = len(ks)
-                k_arr = jnp.asarray(ks, jnp.float32)[:, None]
-                res = rollout(
-                    chain,
-                    ctrl,
-                    {"k_r": k_arr, "k_t": k_arr},
-                    jnp.broadcast_to(q0, (G, *q0.shape)),
-                    jnp.broadcast_to(goal, (G, *goal.shape)),
-                    plant=plant,
-                    plant_options=opts,
-                    steps=max(1, int(round(duration / _common.DT))),
-                )
-                for g, k in enumerate(ks):
-                    dev = np.asarray(res.metrics[metric])[g]
-                    ok = ~np.asarray(res.metrics["diverged"])[g]
+        for ctrl, ref in laws:
+            res = rollout(
+                chain,
+                ctrl,
+                {"k_r": k_arr, "k_t": k_arr},
+                jnp.broadcast_to(q0, (G, *q0.shape)),
+                jnp.broadcast_to(goal, (G, *goal.shape)),
+                plant=plant,
+                plant_options=opts,
+                steps=max(1, int(round(duration / _common.DT))),
+            )
+            m = {k: np.asarray(v) for k, v in res.metrics.items()}
+            for g, k in enumerate(gains):
+                ok = ~m["diverged"][g]
+                row = {
+                    "plant": plant,
+                    "tau_s": TAU if plant == "lag" else 0.0,
+                    "controller": ctrl,
+                    "reference": ref,
+                    "gain": k,
+                    "duration_s": duration,
+                    "n_trials": int(ok.sum()),
+                    "converged_share": float(np.mean(m["converged"][g])),
+                }
+                for stat in ("max", "rms"):
+                    dev = m[f"{stat}_dev_{ref}"][g][ok]
                     q25, med, q75 = (
-                        np.quantile(dev[ok], [0.25, 0.5, 0.75]) if ok.any() else [np.nan] * 3
+                        np.quantile(dev, [0.25, 0.5, 0.75]) if ok.any() else [np.nan] * 3
                     )
-                    rows.append(
+                    row.update(
                         {
-                            "plant": plant,
-                            "tau_s": TAU if plant == "lag" else 0.0,
-                            "controller": ctrl,
-                            "reference": "screw" if ctrl == "proportional" else "line",
-                            "gain": k,
-                            "duration_s": duration,
-                            "n_trials": int(ok.sum()),
-                            "rms_dev_median_m": med,
-                            "rms_dev_q25_m": q25,
-                            "rms_dev_q75_m": q75,
-                            "converged_share": float(
-                                np.mean(np.asarray(res.metrics["converged"])[g])
-                            ),
+                            f"{stat}_dev_median_m": med,
+                            f"{stat}_dev_q25_m": q25,
+                            f"{stat}_dev_q75_m": q75,
                         }
                     )
+                rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -183,8 +182,8 @@ def main(argv=None) -> dict:
     files.append(plotting.savefig(fig, args.out / "deviation.png"))
 
     # Gain study: ideal vs lag plant
-    gains = [1.0, 4.0] if args.quick else [0.1, 0.3, 1.0, 3.0, 10.0, 30.0]
-    n_trials = 1 if args.quick else 64
+    gains = [1.0, 4.0] if args.quick else [0.3, 1.0, 3.0, 10.0, 30.0]
+    n_trials = 1 if args.quick else 32
     study = gain_study(chain, gains, n_trials, args.seed, args.quick)
     _common.write_csv(args.out, "gain_study.csv", study)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=False)
@@ -196,18 +195,18 @@ def main(argv=None) -> dict:
             if s.empty:  # --quick runs the proportional law only
                 continue
             label = "ideal plant" if plant == "ideal" else f"lag plant τ = {TAU * 1e3:.0f} ms"
-            ax.plot(s["gain"], s["rms_dev_median_m"] * 1e3, "o-", color=color, label=label)
+            ax.plot(s["gain"], s["max_dev_median_m"] * 1e3, "o-", color=color, label=label)
             ax.fill_between(
                 s["gain"],
-                s["rms_dev_q25_m"] * 1e3,
-                s["rms_dev_q75_m"] * 1e3,
+                s["max_dev_q25_m"] * 1e3,
+                s["max_dev_q75_m"] * 1e3,
                 color=color,
                 alpha=0.2,
             )
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("gain k = k_r = k_t [1/s]")
-        ax.set_ylabel(f"RMS deviation from the {ref} [mm]")
+        ax.set_ylabel(f"max deviation from the {ref} [mm]")
         ax.set_title(f"{ctrl}: median and quartiles over {n_trials} random goals", fontsize=9)
         ax.grid(alpha=0.3, which="both")
         if ax.get_legend_handles_labels()[0]:

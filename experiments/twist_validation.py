@@ -67,6 +67,18 @@ def main(argv=None) -> dict:
             runs[task, ctrl] = rec
             m = _common.scalar_metrics(rec.metrics)
             rows.append({"task": task, "controller": ctrl, **GAINS, **m})
+        # the same runs with a 1000× smaller damping z of the pseudo-inverse (eq. 41): how much
+        # of the deviation from the reference paths is due to the damping (no recompile)
+        for ctrl in CONTROLLERS:
+            low = _common.record(
+                chain, ctrl, GAINS, q0, goal, duration=duration, samples=samples, damping=1e-6
+            )
+            rows[-2 if ctrl == "proportional" else -1].update(
+                {
+                    "max_dev_screw_z1e-6": float(low.metrics["max_dev_screw"]),
+                    "max_dev_line_z1e-6": float(low.metrics["max_dev_line"]),
+                }
+            )
         runs[task, "screw"] = _common.screw_path(pose0, goal)
         runs[task, "line"] = _common.line_path(pose0, goal)
     table = pd.DataFrame(rows)
@@ -134,6 +146,14 @@ def main(argv=None) -> dict:
             "decoupled_rms_dev_line_m": float(sub.loc["decoupled", "rms_dev_line"]),
             "decoupled_max_dev_line_m": float(sub.loc["decoupled", "max_dev_line"]),
             "proportional_rms_dev_line_m": float(sub.loc["proportional", "rms_dev_line"]),
+            "proportional_max_dev_line_m": float(sub.loc["proportional", "max_dev_line"]),
+            "decoupled_max_dev_screw_m": float(sub.loc["decoupled", "max_dev_screw"]),
+            "damping_1e-6": {
+                "proportional_max_dev_screw_m": float(
+                    sub.loc["proportional", "max_dev_screw_z1e-6"]
+                ),
+                "decoupled_max_dev_line_m": float(sub.loc["decoupled", "max_dev_line_z1e-6"]),
+            },
             "t_converge_s": {c: float(sub.loc[c, "t_converge"]) for c in CONTROLLERS},
             "converged": {c: bool(sub.loc[c, "converged"]) for c in CONTROLLERS},
             "joint_travel_rad": travel,

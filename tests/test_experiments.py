@@ -52,9 +52,11 @@ def test_twist_validation(tmp_path):
     assert set(table["controller"]) == {"proportional", "decoupled"}
     summary = json.loads((out / "summary.json").read_text())
     for task in summary["tasks"].values():
-        # ideal plant, k_r = k_t: the proportional law follows its screw, the decoupled its line
-        assert task["proportional_max_dev_screw_m"] < 1e-3
-        assert task["decoupled_max_dev_line_m"] < 1e-3
+        # ideal plant, k_r = k_t: the proportional law follows its screw path and the decoupled
+        # law its straight line, each far closer to its own reference than to the other one
+        assert task["proportional_max_dev_screw_m"] < 0.1 * task["proportional_max_dev_line_m"]
+        assert task["decoupled_max_dev_line_m"] < 0.1 * task["decoupled_max_dev_screw_m"]
+        assert task["proportional_max_dev_line_m"] > 5e-3  # the two paths differ visibly
         assert len(task["joint_travel_rad"]["proportional"]) == 7
 
 
@@ -65,7 +67,7 @@ def test_pose_to_pose(tmp_path):
     study = pd.read_csv(out / "gain_study.csv")
     assert set(study["plant"]) == {"ideal", "lag"}
     assert set(study["controller"]) == {"proportional"}  # --quick: the proportional law only
-    assert np.isfinite(study["rms_dev_median_m"]).all()
+    assert np.isfinite(study[["max_dev_median_m", "rms_dev_median_m"]]).all().all()
     assert len(pd.read_csv(out / "metrics.csv")) == 3
 
 
