@@ -44,6 +44,7 @@ TOLERANCE = (1e-3, 1e-3)
 
 _MAX_ANGLE = 1e3  # rad: joint angles beyond this count as a blow-up
 _MAX_RATE = 1e6  # rad/s: commanded joint speeds beyond this count as a blow-up
+_MIN_PATH = 1e-6  # m: relative deviations of shorter paths (rounding noise) are reported as 0
 _DEFAULT_GOAL_TOLERANCE = 1e-2  # ‖2 ln q̂_e‖ below which a goal sequence moves to its next goal
 
 # Incremented each time the rollout is traced (i.e. compiled); tests use it to check caching.
@@ -403,7 +404,7 @@ def _finish(acc: _Acc, static: _Static) -> dict[str, Array]:
     rms_s = safe_sqrt(acc.sum_dev_screw2 / n)
     rms_l = safe_sqrt(acc.sum_dev_line2 / n)
     length = acc.path_length
-    has_len = length > 0
+    has_len = length > _MIN_PATH
     safe_len = jnp.where(has_len, length, 1.0)
 
     def rel(x):
