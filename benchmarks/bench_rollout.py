@@ -13,6 +13,7 @@ Writes ``benchmarks/results/rollout_<device>.json`` and prints a table.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import platform
 import time
@@ -39,7 +40,7 @@ def _trials(chain, batch, dtype, seed=0):
 
 
 def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
-    from dqjax import rollout as R
+    R = importlib.import_module("dqjax.rollout")
 
     q0, goal = _trials(chain, batch, dtype)
     kw = dict(steps=steps, backend=backend, unroll=unroll)
@@ -72,7 +73,7 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
 
 def compile_time(chain, controller, dtype):
     """Lowering + XLA compilation of the rollout alone (batch 4096, 2000 steps)."""
-    from dqjax import rollout as R
+    R = importlib.import_module("dqjax.rollout")
 
     q0, goal = _trials(chain, 4096, dtype)
     ctrl = R.get_controller(controller)

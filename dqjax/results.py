@@ -35,8 +35,8 @@ import numpy as np
 import pandas as pd
 
 from dqjax import dq
-from dqjax import rollout as _rollout
 from dqjax.controllers import Controller, get_controller
+from dqjax.rollout import TOLERANCE, metric_names, rollout, split_plant_options
 
 __all__ = [
     "Results",
@@ -159,7 +159,7 @@ def _plant_specs(plant, plant_options) -> list[tuple[str, dict[str, Any]]]:
 def _plant_columns(model, name: str, options: Mapping[str, Any]) -> dict[str, Any]:
     from dqjax import plants
 
-    static, params = _rollout._split_plant_options(model, name, dict(options))
+    static, params = split_plant_options(model, name, dict(options))
     plant = plants.get_plant(name, model, **dict(static))
     cols = {f"plant_{k}": v for k, v in plant.options}
     cols.update({f"plant_{k}": float(v) for k, v in params.items()})
@@ -234,7 +234,7 @@ def _run_chunks(model, ctrl, settings, q0, goal, chunk_size, run_kwargs, progres
         idx = np.where(idx < b, idx, b - 1)  # pad the last chunk with its last row: no recompile
         rows = trial_rows[idx]
         g = {k: jnp.asarray(v[idx], dtype) for k, v in gain_rows.items()}
-        res = _rollout.rollout(model, ctrl, g, q0[rows], goal[rows], **run_kwargs)
+        res = rollout(model, ctrl, g, q0[rows], goal[rows], **run_kwargs)
         for k, v in res.metrics.items():
             parts.setdefault(k, []).append(np.asarray(v)[: b - a])
     return {k: np.concatenate(v) for k, v in parts.items()}
@@ -252,7 +252,7 @@ def evaluate(
     steps: int = 2000,
     chunk_size: int = 4096,
     seed: int | None = None,
-    tolerance: tuple[float, float] = _rollout.TOLERANCE,
+    tolerance: tuple[float, float] = TOLERANCE,
     damping: float = 1e-3,
     backend: str = "dq",
     goal_tolerance: float | None = None,
@@ -386,7 +386,7 @@ def wilson_interval(successes, n, confidence: float = 0.95) -> tuple[np.ndarray,
 
 
 def _metric_columns(table: pd.DataFrame) -> set[str]:
-    names = set(_rollout.metric_names(64, goal_sequence=True))
+    names = set(metric_names(64, goal_sequence=True))
     return {c for c in table.columns if c in names}
 
 

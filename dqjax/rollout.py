@@ -37,7 +37,14 @@ from dqjax import dq, metrics
 from dqjax._numerics import cross, dot, safe_norm, safe_sqrt
 from dqjax.controllers import Controller, get_controller, validate_gains
 
-__all__ = ["Rollout", "rollout", "METRIC_NAMES", "TOLERANCE"]
+__all__ = [
+    "Rollout",
+    "rollout",
+    "metric_names",
+    "split_plant_options",
+    "METRIC_NAMES",
+    "TOLERANCE",
+]
 
 TOLERANCE = (1e-3, 1e-3)
 """Default convergence tolerance: (position error in m, rotation error in rad)."""
@@ -203,7 +210,7 @@ def _freeze(bad: Array, old, new):
     return jax.tree.map(pick, old, new)
 
 
-def _split_plant_options(chain, name: str, options: Mapping[str, Any]):
+def split_plant_options(chain, name: str, options: Mapping[str, Any]):
     """Split plant options into static constructor options and traced numeric parameters.
 
     Options named in the plant's ``default_params`` (e.g. the lag's ``tau``) become traced
@@ -552,7 +559,7 @@ def rollout(
         raise ValueError(f"backend must be 'dq' or 'mjx', got {backend!r}")
     if not isinstance(plant, str):
         raise TypeError(f"plant must be a plant name (str), got {type(plant).__name__}")
-    options, plant_params = _split_plant_options(model, plant, dict(plant_options or {}))
+    options, plant_params = split_plant_options(model, plant, dict(plant_options or {}))
     plant_params = {k: jnp.asarray(v, dtype) for k, v in plant_params.items()}
     merged = validate_gains(ctrl, gains)
     gain_batch = [jnp.shape(v) for v in merged.values()]

@@ -8,13 +8,14 @@ rotation, a general configuration goal and a NaN start.
 
 from __future__ import annotations
 
+import importlib
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_metrics import np_path_metrics
 
 from dqjax import dq
-from dqjax import rollout as rollout_mod
 from dqjax.kinematics import forward_kinematics, panda
 from dqjax.rollout import rollout
 
@@ -23,6 +24,8 @@ DT = 1 / 970
 STEPS = 2000
 K = 5.0  # 1/s: the tolerance of 1 mm / 1 mrad is reached in ~1.7 s from 3 rad
 DAMPING = 1e-6  # small: the damping z = 1e-3 alone moves the path off the screw by ~1 mm
+# the module (dqjax.rollout, the name, is the function re-exported by the package)
+rollout_mod = importlib.import_module("dqjax.rollout")
 NAMES = ["screw", "translation", "goal_is_start", "near_pi", "configuration", "nan_start"]
 
 

@@ -1,0 +1,219 @@
+"""Result tables: gain grids, summaries (vs numpy and scipy's Wilson interval), Parquet round trip,
+and evaluate (reproducible, chunking-invariant, NaN-free, diverged trials counted but excluded)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.stats import binomtest
+
+from dqjax import results, trials
+from dqjax.kinematics import panda
+from dqjax.rollout import metric_names, rollout
+
+STEPS = 300
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return panda()
+
+
+def test_gain_settings_grid_and_filtering():
+    s = results.gain_settings(
+        "proportional", {"k_r": [1.0, 2.0], "k_t": 3.0, "theta_mu": [0.1, 0.2]}
+    )
+    assert s == [{"k_r": 1.0, "k_t": 3.0}, {"k_r": 2.0, "k_t": 3.0}]  # theta_mu dropped, deduped
+    b = results.gain_settings("bounded", {"k_r": [1.0, 2.0], "theta_mu": [0.1, 0.2]})
+    assert len(b) == 4 and all(set(x) == {"k_r", "k_t", "theta_mu", "d_mu"} for x in b)
+    assert results.gain_settings("sjoberg") == [{"k": 1.0}]
+    per = results.gain_settings(
+        "cosine", {"cosine": [{"k": 2.0}, {"k": 4.0}], "sjoberg": {"k": 9.0}}
+    )
+    assert per == [{"k": 2.0}, {"k": 4.0}]
+    with pytest.raises(ValueError, match="k_r"):
+        results.gain_settings("proportional", {"k_r": -1.0})
+    with pytest.raises(TypeError):
+        results.gain_settings("proportional", 3.0)
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (57, 120), (1, 1)])
+def test_wilson_interval_vs_scipy(k, n):
+    lo, hi = results.wilson_interval(k, n, 0.95)
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose([lo, hi], [ci.low, ci.high], atol=1e-12)
+    lo0, hi0 = results.wilson_interval(0, 0)
+    assert (lo0, hi0) == (0.0, 1.0)
+
+
+def _synthetic_table(rng, n=40):
+    t = pd.DataFrame(
+        {
+            "trial": np.arange(n),
+            "controller": np.where(np.arange(n) < n // 2, "a", "b"),
+            "k_r": 1.0,
+            "valid": rng.random(n) > 0.1,
+            "diverged": rng.random(n) > 0.85,
+            "converged": rng.random(n) > 0.3,
+            "t_converge": rng.random(n),
+            "final_pos_err": rng.random(n),
+            "path_length": rng.random(n),
+        }
+    )
+    return t
+
+
+def test_summarize_vs_numpy():
+    rng = np.random.default_rng(0)
+    t = _synthetic_table(rng)
+    s = results.summarize(t, by=["controller"])
+    assert list(s["controller"]) == ["a", "b"]
+    for _, row in s.iterrows():
+        g = t[t["controller"] == row["controller"]]
+        used = g[g["valid"] & ~g["diverged"]]
+        conv = used[used["converged"]]
+        assert row["n_trials"] == len(g)
+        assert row["n_invalid"] == (~g["valid"]).sum()
+        assert row["n_diverged"] == (g["valid"] & g["diverged"]).sum()
+        assert row["n_used"] == len(used)
+        assert row["n_converged"] == len(conv)
+        assert row["success_rate"] == pytest.approx(len(conv) / len(used))
+        ci = binomtest(len(conv), len(used)).proportion_ci(method="wilson")
+        assert row["success_ci_low"] == pytest.approx(ci.low)
+        assert row["success_ci_high"] == pytest.approx(ci.high)
+        x = used["final_pos_err"].to_numpy()
+        assert row["final_pos_err_median"] == pytest.approx(np.median(x))
+        assert row["final_pos_err_q25"] == pytest.approx(np.quantile(x, 0.25))
+        assert row["final_pos_err_q75"] == pytest.approx(np.quantile(x, 0.75))
+        assert row["final_pos_err_mean"] == pytest.approx(np.mean(x))
+        # t_converge over converged (and used) trials only
+        assert row["t_converge_median"] == pytest.approx(np.median(conv["t_converge"]))
+    # default grouping: the configuration columns (controller, k_r), not trial/valid/metrics
+    assert results.default_grouping(t) == ["controller", "k_r"]
+    with pytest.raises(ValueError, match="nope"):
+        results.summarize(t, by=["nope"])
+
+
+def test_parquet_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    t = _synthetic_table(rng)
+    t["joint_limit_hits"] = np.arange(len(t), dtype=np.int32)
+    path = results.write_parquet(t, tmp_path / "sub" / "table.parquet")
+    back = results.read_parquet(path)
+    pd.testing.assert_frame_equal(back, t)
+
+
+@pytest.fixture(scope="module")
+def small_trials(chain):
+    tr = trials.configuration_goals(chain, __import__("jax").random.PRNGKey(7), 5, margin=0.3)
+    # a NaN start in trial 4
+    return dataclasses.replace(tr, q0=tr.q0.at[4].set(jnp.nan))
+
+
+@pytest.fixture(scope="module")
+def evaluated(chain, small_trials):
+    return results.evaluate(
+        chain,
+        small_trials,
+        controllers=("proportional", "decoupled"),
+        gains={"k_r": [2.0, 4.0], "k_t": 3.0},
+        steps=STEPS,
+        chunk_size=4,
+        seed=7,
+    )
+
+
+def test_evaluate_table(evaluated, small_trials):
+    table = evaluated.table
+    assert len(table) == 2 * 2 * 5  # controllers × gain settings × trials
+    for col in [
+        "trial",
+        "controller",
+        "k_r",
+        "k_t",
+        "plant",
+        "dt",
+        "steps",
+        "seed",
+        "theta_0",
+        "d_0",
+        "q0_1",
+        "q0_7",
+        *metric_names(),
+    ]:
+        assert col in table.columns, col
+    assert not table.isna().any().any()  # NaN-free
+    nan_rows = table[table["trial"] == 4]
+    assert nan_rows["diverged"].all() and not nan_rows["converged"].any()
+    assert not table[table["trial"] != 4]["diverged"].any()
+    assert set(table["seed"]) == {7}
+    # descriptors: theta_0 is the initial error angle in [0, π]
+    assert ((table["theta_0"] >= 0) & (table["theta_0"] <= np.pi)).all()
+    s = evaluated.summary
+    assert len(s) == 4
+    assert (s["n_trials"] == 5).all() and (s["n_diverged"] == 1).all() and (s["n_used"] == 4).all()
+
+
+def test_evaluate_matches_rollout_and_is_reproducible(chain, small_trials, evaluated):
+    """Chunking (with padding) does not change a trial's numbers; same seed, same table."""
+    rows = evaluated.table[
+        (evaluated.table["controller"] == "proportional") & (evaluated.table["k_r"] == 4.0)
+    ]
+    direct = rollout(
+        chain,
+        "proportional",
+        {"k_r": jnp.full(5, 4.0), "k_t": jnp.full(5, 3.0)},
+        small_trials.q0,
+        small_trials.goal,
+        steps=STEPS,
+    )
+    for name, v in direct.metrics.items():
+        np.testing.assert_allclose(
+            rows[name].to_numpy(dtype=float),
+            np.asarray(v, float),
+            rtol=1e-12,
+            atol=1e-14,
+            err_msg=name,
+        )
+    again = results.evaluate(
+        chain,
+        small_trials,
+        controllers=("proportional", "decoupled"),
+        gains={"k_r": [2.0, 4.0], "k_t": 3.0},
+        steps=STEPS,
+        chunk_size=4,
+        seed=7,
+    )
+    pd.testing.assert_frame_equal(again.table, evaluated.table)
+
+
+def test_evaluate_from_seed_and_plants(chain):
+    a = results.evaluate(
+        chain,
+        3,
+        controllers=("proportional",),
+        steps=50,
+        seed=3,
+        chunk_size=3,
+        plant=["ideal", ("lag", {"tau": 0.03})],
+    )
+    b = results.evaluate(
+        chain,
+        3,
+        controllers=("proportional",),
+        steps=50,
+        seed=3,
+        chunk_size=3,
+        plant=["ideal", ("lag", {"tau": 0.03})],
+    )
+    pd.testing.assert_frame_equal(a.table, b.table)
+    assert set(a.table["plant"]) == {"ideal", "lag"}
+    assert set(a.table["plant_tau"]) == {0.0, 0.03}
+    c = results.evaluate(chain, 3, controllers=("proportional",), steps=50, seed=4, chunk_size=3)
+    assert not np.allclose(c.table["q0_1"], a.table["q0_1"][:3])
+    with pytest.raises(TypeError, match="trials"):
+        results.evaluate(chain, "abc")
