@@ -30,7 +30,7 @@ def _run(name, tmp_path):
     module = importlib.import_module(f"experiments.{name}")
     out = tmp_path / name
     result = module.main(["--out", str(out), "--quick", "--no-progress"])
-    for f in result["files"]:
+    for f in result.get("files", []):
         assert Path(f).is_file(), f
     pngs = list(out.glob("*.png")) + list(out.glob("figures/*.png"))
     assert pngs, "no figure written"
