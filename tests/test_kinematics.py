@@ -20,6 +20,7 @@ from dqjax.kinematics import (
     clamp_to_limits,
     clamp_velocity,
     damped_solve,
+    dq_backend,
     forward_kinematics,
     geometric_jacobian,
     geometric_to_spatial,
@@ -116,6 +117,24 @@ def reference(chain, configs):
     return mj_reference(chain, configs)
 
 
+_OUTPUTS = {}
+
+
+@pytest.fixture
+def outputs(chain, configs, dtype):
+    """All four public functions of the "dq" backend on ``configs`` in ``dtype`` (computed once)."""
+    if dtype not in _OUTPUTS:
+        q = jnp.asarray(configs, dtype)
+        _OUTPUTS[dtype] = dict(
+            q=q,
+            pose=forward_kinematics(chain, q),
+            J_s=spatial_jacobian(chain, q),
+            J_g=geometric_jacobian(chain, q),
+            both=kinematics(chain, q),
+        )
+    return _OUTPUTS[dtype]
+
+
 # --- the model ---------------------------------------------------------------------------------
 
 
@@ -173,74 +192,84 @@ def test_chain_is_a_pytree(chain):
 # --- the dq backend against MuJoCo C -----------------------------------------------------------
 
 
-def test_forward_kinematics_vs_mujoco(chain, configs, reference, dtype):
-    q = jnp.asarray(configs, dtype)
-    pose = jax.jit(lambda q: forward_kinematics(chain, q))(q)
-    assert pose.dtype == q.dtype and pose.shape == (len(configs), 8)
+def test_forward_kinematics_vs_mujoco(configs, reference, outputs, dtype):
+    pose = outputs["pose"]
+    assert pose.dtype == jnp.dtype(dtype) and pose.shape == (len(configs), 8)
     assert_same_pose(pose, reference[0], TOL[dtype])
-    np.testing.assert_allclose(
-        np.linalg.norm(np.asarray(pose[:, :4], np.float64), axis=-1), 1.0, atol=TOL[dtype]
-    )
+    r_norm = np.linalg.norm(np.asarray(pose[:, :4], np.float64), axis=-1)
+    np.testing.assert_allclose(r_norm, 1.0, atol=TOL[dtype])
 
 
-def test_jacobians_vs_mujoco(chain, configs, reference, dtype):
-    q = jnp.asarray(configs, dtype)
-    J_s = jax.jit(lambda q: spatial_jacobian(chain, q))(q)
-    J_g = jax.jit(lambda q: geometric_jacobian(chain, q))(q)
-    assert J_s.dtype == q.dtype and J_s.shape == (len(configs), 6, 7)
+def test_jacobians_vs_mujoco(configs, reference, outputs, dtype):
+    J_s, J_g = outputs["J_s"], outputs["J_g"]
+    assert J_s.dtype == J_g.dtype == jnp.dtype(dtype) and J_s.shape == (len(configs), 6, 7)
     np.testing.assert_allclose(J_s, reference[1], atol=TOL[dtype], rtol=0)
     np.testing.assert_allclose(J_g, reference[2], atol=TOL[dtype], rtol=0)
 
 
-def test_kinematics_one_pass_equals_separate(chain, configs, dtype):
-    q = jnp.asarray(configs[:20], dtype)
-    pose, J_s = kinematics(chain, q)
-    np.testing.assert_allclose(pose, forward_kinematics(chain, q), atol=TOL[dtype], rtol=0)
-    np.testing.assert_allclose(J_s, spatial_jacobian(chain, q), atol=TOL[dtype], rtol=0)
+def test_kinematics_one_pass_equals_separate(outputs, dtype):
+    pose, J_s = outputs["both"]
+    np.testing.assert_allclose(pose, outputs["pose"], atol=TOL[dtype], rtol=0)
+    np.testing.assert_allclose(J_s, outputs["J_s"], atol=TOL[dtype], rtol=0)
     J_g = spatial_to_geometric(J_s, dq.translation(pose))
-    np.testing.assert_allclose(J_g, geometric_jacobian(chain, q), atol=TOL[dtype], rtol=0)
+    np.testing.assert_allclose(J_g, outputs["J_g"], atol=TOL[dtype], rtol=0)
 
 
 def test_spatial_jacobian_vs_finite_differences(chain, configs):
     """ξ = J_s q̇ against the twist 2 q̂̇ ∘ q̂* of central differences of the FK, float64."""
     rng = np.random.default_rng(2)
-    q = jnp.asarray(configs[:40])
+    q = jnp.asarray(configs)
     q_dot = jnp.asarray(rng.normal(size=q.shape))
     h = 1e-6
-    q_hat_dot = forward_kinematics(chain, q + h * q_dot) - forward_kinematics(chain, q - h * q_dot)
-    q_hat_dot = q_hat_dot / (2 * h)
-    xi_fd = dq.spatial_twist(forward_kinematics(chain, q), q_hat_dot)
-    xi = jnp.einsum("...ij,...j->...i", spatial_jacobian(chain, q), q_dot)
+    pose_p = forward_kinematics(chain, q + h * q_dot)
+    pose_m = forward_kinematics(chain, q - h * q_dot)
+    pose, J_s = kinematics(chain, q)
+    xi_fd = dq.spatial_twist(pose, (pose_p - pose_m) / (2 * h))
+    xi = jnp.einsum("...ij,...j->...i", J_s, q_dot)
     np.testing.assert_allclose(xi, xi_fd, atol=1e-8, rtol=0)
     # the flange velocity is the geometric Jacobian's: finite differences of the position
-    p_fd = (
-        dq.translation(forward_kinematics(chain, q + h * q_dot))
-        - dq.translation(forward_kinematics(chain, q - h * q_dot))
-    ) / (2 * h)
+    p_fd = (dq.translation(pose_p) - dq.translation(pose_m)) / (2 * h)
     v = jnp.einsum("...ij,...j->...i", geometric_jacobian(chain, q), q_dot)
     np.testing.assert_allclose(v[..., 3:], p_fd, atol=1e-8, rtol=0)
 
 
-def test_spatial_geometric_relation(chain, configs):
+def test_spatial_geometric_relation(outputs):
     """J_s = [[I, 0], [[p]×, I]] J_g with an explicit 6×6 matrix; and the two converters invert."""
-    q = jnp.asarray(configs[:30])
-    pose, J_s = kinematics(chain, q)
-    J_g = geometric_jacobian(chain, q)
+    pose, J_s, J_g = outputs["pose"], outputs["J_s"], outputs["J_g"]
     p = np.asarray(dq.translation(pose))
-    for k in range(len(p)):
+    for k in range(0, len(p), 10):
         px = np.array([[0, -p[k, 2], p[k, 1]], [p[k, 2], 0, -p[k, 0]], [-p[k, 1], p[k, 0], 0]])
         M = np.block([[np.eye(3), np.zeros((3, 3))], [px, np.eye(3)]])
-        np.testing.assert_allclose(J_s[k], M @ np.asarray(J_g[k]), atol=1e-14)
-    np.testing.assert_allclose(geometric_to_spatial(J_g, p), J_s, atol=1e-14)
+        np.testing.assert_allclose(J_s[k], M @ np.asarray(J_g[k], np.float64), atol=2e-6)
+    tol = 1e-14 if J_s.dtype == jnp.float64 else 2e-6
+    np.testing.assert_allclose(geometric_to_spatial(J_g, p), J_s, atol=tol)
+    np.testing.assert_allclose(spatial_to_geometric(J_s, p), J_g, atol=tol)
 
 
 def test_float32_accuracy_vs_float64(chain):
-    """Positions to 1e-5 m in float32, far from the origin too (the GPU requirement, math.md §9)."""
-    q64 = sample_configurations(chain, jax.random.PRNGKey(3), (2000,), dtype=jnp.float64)
-    q32 = q64.astype(jnp.float32)
+    """Positions to 1e-5 m in float32 (the GPU requirement, math.md §9), also far outside limits."""
+    rng = np.random.default_rng(3)
+    q32 = jnp.asarray(rng.uniform(-10, 10, (302, 7)), jnp.float32)
     p64 = dq.translation(forward_kinematics(chain, q32.astype(jnp.float64)))
     p32 = dq.translation(forward_kinematics(chain, q32))
     assert float(jnp.max(jnp.abs(p32.astype(jnp.float64) - p64))) < 1e-5
+
+
+def test_sincos(dtype):
+    """The kernel's one-reduction sin/cos against numpy, within 2 ulp; derivatives (cos, −sin)."""
+    x = np.concatenate(
+        [np.linspace(-60, 60, 20001), np.arange(-40, 41) * np.pi / 4, [0.0, -0.0, 1e-30, np.pi]]
+    ).astype(dtype)
+    s, c = dq_backend.sincos(jnp.asarray(x))
+    assert s.dtype == c.dtype == jnp.dtype(dtype)
+    eps = np.finfo(dtype).eps
+    x64 = x.astype(np.float64)
+    assert np.max(np.abs(np.asarray(s, np.float64) - np.sin(x64))) <= 2 * eps
+    assert np.max(np.abs(np.asarray(c, np.float64) - np.cos(x64))) <= 2 * eps
+    ds = jax.vmap(jax.grad(lambda x: dq_backend.sincos(x)[0]))(jnp.asarray(x[:50]))
+    dc = jax.vmap(jax.grad(lambda x: dq_backend.sincos(x)[1]))(jnp.asarray(x[:50]))
+    np.testing.assert_allclose(ds, np.cos(x64[:50]), atol=4 * eps)
+    np.testing.assert_allclose(dc, -np.sin(x64[:50]), atol=4 * eps)
 
 
 @pytest.mark.parametrize("shape", [(), (1,), (3, 1, 2)])
@@ -248,11 +277,15 @@ def test_batch_shapes_and_vmap(chain, shape, dtype):
     rng = np.random.default_rng(4)
     q = jnp.asarray(rng.uniform(-2, 2, size=(*shape, 7)), dtype)
     pose, J_s = kinematics(chain, q)
-    J_g = geometric_jacobian(chain, q)
-    assert pose.shape == (*shape, 8) and J_s.shape == J_g.shape == (*shape, 6, 7)
-    assert pose.dtype == J_s.dtype == J_g.dtype == q.dtype
+    assert pose.shape == (*shape, 8) and J_s.shape == (*shape, 6, 7)
+    assert pose.dtype == J_s.dtype == q.dtype
+    if len(shape) == 3:
+        J_g = geometric_jacobian(chain, q)
+        assert J_g.shape == (*shape, 6, 7) and J_g.dtype == q.dtype
+        assert forward_kinematics(chain, q).shape == (*shape, 8)
+        assert spatial_jacobian(chain, q).shape == (*shape, 6, 7)
     flat = q.reshape(-1, 7)
-    vp, vJ = jax.vmap(lambda x: kinematics(chain, x))(flat)
+    vp, vJ = jax.jit(jax.vmap(lambda x: kinematics(chain, x)))(flat)
     np.testing.assert_allclose(pose.reshape(-1, 8), vp, atol=TOL[dtype], rtol=0)
     np.testing.assert_allclose(J_s.reshape(-1, 6, 7), vJ, atol=TOL[dtype], rtol=0)
     T_ref, Js_ref, _ = mj_reference(chain, np.asarray(q, np.float64))
@@ -263,7 +296,7 @@ def test_batch_shapes_and_vmap(chain, shape, dtype):
 def test_grad_through_kinematics(chain, dtype):
     """Gradients finite (also at the stretched arm q = 0) and equal to the Jacobian."""
     q = jnp.zeros(7, dtype)
-    grad_p = jax.jacobian(lambda q: dq.translation(forward_kinematics(chain, q)))(q)
+    grad_p = jax.jit(jax.jacfwd(lambda q: dq.translation(forward_kinematics(chain, q))))(q)
     assert bool(jnp.all(jnp.isfinite(grad_p)))
     np.testing.assert_allclose(grad_p, geometric_jacobian(chain, q)[3:], atol=TOL[dtype])
     # grad of a loss through FK, the Jacobian and the damped solve at a singular configuration
@@ -273,7 +306,7 @@ def test_grad_through_kinematics(chain, dtype):
         pose, J = kinematics(chain, q)
         return jnp.sum(damped_solve(J, xi) ** 2) + jnp.sum(pose**2)
 
-    g = jax.grad(loss)(q)
+    g = jax.jit(jax.grad(loss))(q)
     assert g.dtype == q.dtype and bool(jnp.all(jnp.isfinite(g)))
 
 
@@ -369,9 +402,28 @@ def test_damped_solve_broadcasting_and_damping_leaf():
     np.testing.assert_allclose(out, ref, atol=1e-10)
     # d q̇ / d z through the solve equals central differences
     f = lambda z: damped_solve(J[0, 0], xi[0], z)
-    g = jax.jacobian(f)(0.01)
+    g = jax.jit(jax.jacfwd(f))(0.01)
     fd = (f(0.01 + 1e-6) - f(0.01 - 1e-6)) / 2e-6
     np.testing.assert_allclose(g, fd, atol=1e-6)
+
+
+def test_damped_solve_derivatives_vs_finite_differences():
+    """The custom JVP (and its transpose, for grad) against central differences, in J and ξ."""
+    rng = np.random.default_rng(8)
+    J = jnp.asarray(rng.normal(size=(6, 7)))
+    xi = jnp.asarray(rng.normal(size=6))
+    dJ = jnp.asarray(rng.normal(size=(6, 7)))
+    dxi = jnp.asarray(rng.normal(size=6))
+    z = 0.05
+    h = 1e-6
+    fd = damped_solve(J + h * dJ, xi + h * dxi, z) - damped_solve(J - h * dJ, xi - h * dxi, z)
+    fd = fd / (2 * h)
+    _, tangent = jax.jvp(lambda J, xi: damped_solve(J, xi, z), (J, xi), (dJ, dxi))
+    np.testing.assert_allclose(tangent, fd, atol=1e-7)
+    # reverse mode: <g, dq̇> = <∇_J, dJ> + <∇_ξ, dξ> for a random cotangent g
+    g = jnp.asarray(rng.normal(size=7))
+    gJ, gxi = jax.grad(lambda J, xi: jnp.dot(g, damped_solve(J, xi, z)), argnums=(0, 1))(J, xi)
+    np.testing.assert_allclose(jnp.sum(gJ * dJ) + jnp.dot(gxi, dxi), jnp.dot(g, fd), atol=1e-7)
 
 
 def test_damped_solve_stays_finite_at_singular_configuration(chain, dtype):

@@ -12,6 +12,9 @@ under ``jit``, ``vmap`` and ``grad``.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -40,10 +43,24 @@ def _check(chain, q, backend: str):
     return check_last_dim(q, chain.n_joints, "q")
 
 
+@jax.jit
 def _mjx(chain, q):
     from dqjax.kinematics import mjx_backend
 
     return mjx_backend.kinematics(chain, q)
+
+
+@functools.partial(jax.jit, static_argnames=("what",))
+def _dq(chain, q, what: str):
+    """The "dq" backend as one compiled program per (chain, shape, dtype, what)."""
+    if what == "pose":
+        return dq_backend.forward_kinematics(chain.screws, chain.home, q)
+    if what == "spatial":
+        return dq_backend.spatial_jacobian(chain.screws, chain.home, q)
+    pose, J_s = dq_backend.kinematics(chain.screws, chain.home, q)
+    if what == "geometric":
+        return spatial_to_geometric(J_s, _position(pose))
+    return pose, J_s
 
 
 def spatial_to_geometric(
@@ -83,7 +100,7 @@ def forward_kinematics(
     """
     q = _check(chain, q, backend)
     if backend == "dq":
-        return dq_backend.forward_kinematics(chain.screws, chain.home, q)
+        return _dq(chain, q, "pose")
     return _mjx(chain, q)[0]
 
 
@@ -96,7 +113,7 @@ def spatial_jacobian(
     """
     q = _check(chain, q, backend)
     if backend == "dq":
-        return dq_backend.spatial_jacobian(chain.screws, chain.home, q)
+        return _dq(chain, q, "spatial")
     return _mjx(chain, q)[1]
 
 
@@ -106,8 +123,7 @@ def geometric_jacobian(
     """Geometric Jacobian at the flange ``(..., 6, n)``: rows ``(ω, ṗ_flange)`` (math.md §6)."""
     q = _check(chain, q, backend)
     if backend == "dq":
-        pose, J_s = dq_backend.kinematics(chain.screws, chain.home, q)
-        return spatial_to_geometric(J_s, _position(pose))
+        return _dq(chain, q, "geometric")
     return _mjx(chain, q)[2]
 
 
@@ -121,6 +137,6 @@ def kinematics(
     """
     q = _check(chain, q, backend)
     if backend == "dq":
-        return dq_backend.kinematics(chain.screws, chain.home, q)
+        return _dq(chain, q, "both")
     pose, J_s, _ = _mjx(chain, q)
     return pose, J_s

@@ -78,9 +78,9 @@ def kinematics(chain, q: Array) -> tuple[Array, Array, Array]:
         J_s = jnp.concatenate([w, jacp_o[dof_adr].T], axis=0)
         J_g = jnp.concatenate([w, jacp_f[dof_adr].T], axis=0)
         r = quat.from_matrix(R)
-        t = jnp.concatenate([jnp.zeros((1,), dtype), p])
+        t = jnp.concatenate([jnp.zeros((1,), p.dtype), p])
         pose = jnp.concatenate([r, 0.5 * quat._mul(t, r)])
-        return pose, J_s, J_g
+        return pose.astype(dtype), J_s.astype(dtype), J_g.astype(dtype)
 
     flat = q.reshape((-1, n))
     pose, J_s, J_g = jax.vmap(one)(flat)

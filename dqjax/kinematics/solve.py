@@ -9,8 +9,6 @@ and GPU (``benchmarks/bench_kinematics.py`` measures it).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -56,19 +54,24 @@ def damped_solve(
             f"{tuple(z.shape)} do not broadcast"
         ) from e
 
-    return _solve(J, xi, z, batch)
+    J = jnp.broadcast_to(J, (*batch, 6, J.shape[-1]))
+    xi = jnp.broadcast_to(xi, (*batch, 6))
+    z = jnp.broadcast_to(z, batch)
+    return _solve_jit(J, xi, z)
 
 
-@functools.partial(jax.jit, static_argnames=("batch",))
-def _solve(J, xi, z, batch):
-    rows = [J[..., j, :] for j in range(6)]  # each (..., n)
-    # A = J Jᵀ + z I (lower triangle), element-wise products summed over the joints.
+def _gram(rows, z):
+    """Lower triangle of ``A = J Jᵀ + z I`` (dict keyed ``(j, k)``) from rows ``(..., n)``."""
     A = {}
     for j in range(6):
         for k in range(j + 1):
             a = jnp.sum(rows[j] * rows[k], axis=-1)
             A[j, k] = a + z if j == k else a
-    # Cholesky A = L Lᵀ, unrolled; inv_d[j] = 1 / L[j, j].
+    return A
+
+
+def _cholesky(A):
+    """Unrolled ``A = L Lᵀ``; returns the strict lower ``L`` and ``1 / L_jj``."""
     L, inv_d = {}, [None] * 6
     for j in range(6):
         for k in range(j):
@@ -79,11 +82,15 @@ def _solve(J, xi, z, batch):
         acc = A[j, j]
         for p in range(j):
             acc = acc - L[j, p] * L[j, p]
-        inv_d[j] = 1.0 / jnp.sqrt(acc)
-    # Solve L y = ξ, then Lᵀ w = y.
+        inv_d[j] = jax.lax.rsqrt(acc)
+    return L, inv_d
+
+
+def _cho_solve(L, inv_d, b):
+    """``A⁻¹ b`` for a list of six right-hand sides (linear in ``b``)."""
     y = [None] * 6
     for j in range(6):
-        acc = xi[..., j]
+        acc = b[j]
         for p in range(j):
             acc = acc - L[j, p] * y[p]
         y[j] = acc * inv_d[j]
@@ -93,6 +100,43 @@ def _solve(J, xi, z, batch):
         for p in range(j + 1, 6):
             acc = acc - L[p, j] * w[p]
         w[j] = acc * inv_d[j]
-    # q̇ = Jᵀ w
+    return w
+
+
+def _primal(J, xi, z):
+    rows = [J[..., j, :] for j in range(6)]  # each (..., n)
+    L, inv_d = _cholesky(_gram(rows, z))
+    w = _cho_solve(L, inv_d, [xi[..., j] for j in range(6)])
     q_dot = sum(rows[j] * w[j][..., None] for j in range(6))
-    return jnp.broadcast_to(q_dot, (*batch, J.shape[-1]))
+    return q_dot, (rows, L, inv_d, w)
+
+
+@jax.custom_jvp
+def _solve(J, xi, z):
+    return _primal(J, xi, z)[0]
+
+
+@_solve.defjvp
+def _solve_jvp(primals, tangents):
+    # q̇ = Jᵀ w, A w = ξ, A = J Jᵀ + z I:
+    #   dw = A⁻¹ (dξ − dA w),  dA w = dJ q̇ + J (dJᵀ w) + dz w,  dq̇ = dJᵀ w + Jᵀ dw.
+    # The factor L is reused, so the tangent (and, transposed, the gradient) costs two
+    # substitutions instead of differentiating through the Cholesky factorisation.
+    J, xi, z = primals
+    dJ, dxi, dz = tangents
+    q_dot, (rows, L, inv_d, w) = _primal(J, xi, z)
+    drows = [dJ[..., j, :] for j in range(6)]
+    dJt_w = sum(drows[j] * w[j][..., None] for j in range(6))  # (..., n)
+    rhs = [
+        dxi[..., j]
+        - jnp.sum(drows[j] * q_dot, axis=-1)
+        - jnp.sum(rows[j] * dJt_w, axis=-1)
+        - dz * w[j]
+        for j in range(6)
+    ]
+    dw = _cho_solve(L, inv_d, rhs)
+    dq_dot = dJt_w + sum(rows[j] * dw[j][..., None] for j in range(6))
+    return q_dot, dq_dot
+
+
+_solve_jit = jax.jit(_solve)
