@@ -87,3 +87,34 @@ def cross(a: Array, b: Array) -> Array:
 def dot(a: Array, b: Array, keepdims: bool = False) -> Array:
     """Inner product over the last axis, broadcasting."""
     return jnp.sum(a * b, axis=-1, keepdims=keepdims)
+
+
+def unstack(x: Array) -> tuple[Array, ...]:
+    """The components of the last axis as separate arrays ``(...)`` (structure of arrays).
+
+    The algebra computes on component arrays and packs once at the end: XLA vectorises
+    element-wise code over separate components far better than over a short minor axis (a
+    dual-quaternion product on ``(10⁶, 8)`` float32 runs about 10× faster on CPU this way than with
+    slices and concatenations of the last axis).
+    """
+    return tuple(jnp.moveaxis(x, -1, 0))
+
+
+def stack(components) -> Array:
+    """Inverse of ``unstack``: pack arrays ``(...)`` (broadcast together) into ``(..., n)``."""
+    return jnp.moveaxis(jnp.stack(jnp.broadcast_arrays(*components), axis=0), 0, -1)
+
+
+def cross_c(a: tuple, b: tuple) -> tuple:
+    """Cross product of 3-vectors given as component tuples."""
+    a1, a2, a3 = a
+    b1, b2, b3 = b
+    return (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
+
+
+def dot_c(a: tuple, b: tuple) -> Array:
+    """Inner product of vectors given as component tuples."""
+    out = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:], strict=True):
+        out = out + x * y
+    return out

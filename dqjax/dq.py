@@ -30,11 +30,14 @@ from dqjax import dual, quat
 from dqjax._numerics import (
     as_float,
     check_last_dim,
-    cross,
+    cross_c,
     dot,
+    dot_c,
     safe_sqrt,
     smallest_normal,
+    stack,
     tiny,
+    unstack,
 )
 
 __all__ = [
@@ -78,10 +81,32 @@ def _parts(q: Array) -> tuple[Array, Array]:
     return q[..., :4], q[..., 4:]
 
 
+# Component-level helpers: a dual quaternion as an 8-tuple of arrays (...) (see
+# ``_numerics.unstack``); public functions unpack once, compute, and pack once.
+
+
+def _mul_c(p: tuple, q: tuple) -> tuple:
+    r = quat._mul_c(p[:4], q[:4])
+    s1, s2 = quat._mul_c(p[:4], q[4:]), quat._mul_c(p[4:], q[:4])
+    return (*r, *(a + b for a, b in zip(s1, s2, strict=True)))
+
+
+def _conj_c(q: tuple) -> tuple:
+    return (*quat._conj_c(q[:4]), *quat._conj_c(q[4:]))
+
+
+def _translation_c(q: tuple) -> tuple:
+    """Position ``t = 2 s ∘ r*`` (vector part), as a 3-tuple."""
+    _, tx, ty, tz = quat._mul_c(q[4:], quat._conj_c(q[:4]))
+    return (2.0 * tx, 2.0 * ty, 2.0 * tz)
+
+
+def _shortest_c(q: tuple) -> tuple:
+    return quat._flip_c(quat._negative_hemisphere_c(*q[:4]), q)
+
+
 def _mul(p: Array, q: Array) -> Array:
-    pr, ps = _parts(p)
-    qr, qs = _parts(q)
-    return jnp.concatenate([quat._mul(pr, qr), quat._mul(pr, qs) + quat._mul(ps, qr)], axis=-1)
+    return stack(_mul_c(unstack(p), unstack(q)))
 
 
 def multiply(p: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
@@ -187,7 +212,7 @@ def shortest(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
 
 
 def _shortest(q: Array) -> Array:
-    return jnp.where(quat._negative_hemisphere(q[..., :4]), -q, q)
+    return stack(_shortest_c(unstack(q)))
 
 
 def from_translation_rotation(
@@ -196,15 +221,13 @@ def from_translation_rotation(
     """Pose from position ``t`` and unit rotation quaternion ``r``: ``q̂ = r + ε ½ t ∘ r``."""
     t = check_last_dim(t, 3, "t")
     r = check_last_dim(r, 4, "r")
-    batch = jnp.broadcast_shapes(t.shape[:-1], r.shape[:-1])
-    t, r = jnp.broadcast_to(t, (*batch, 3)), jnp.broadcast_to(r, (*batch, 4))
-    t_quat = jnp.concatenate([jnp.zeros_like(t[..., :1]), t], axis=-1)
-    return jnp.concatenate([r, 0.5 * quat._mul(t_quat, r)], axis=-1)
+    tc, rc = unstack(t), unstack(r)
+    s = quat._mul_c((jnp.zeros_like(tc[0]), *tc), rc)
+    return stack([*rc, *(0.5 * c for c in s)])
 
 
 def _translation(q: Array) -> Array:
-    r, s = _parts(q)
-    return 2.0 * quat._mul(s, quat._conj(r))[..., 1:]
+    return stack(_translation_c(unstack(q)))
 
 
 def translation(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 3"]:
@@ -239,9 +262,10 @@ def from_matrix(T: Float[ArrayLike, "*b 4 4"]) -> Float[Array, "*b 8"]:
 
 def apply(q: Float[ArrayLike, "*b 8"], p: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
     """Apply poses to points: ``R p + t`` (points given in the frame, returned in the base)."""
-    q = check_last_dim(q, 8, "q")
-    p = check_last_dim(p, 3, "p")
-    return quat._rotate(q[..., :4], p) + _translation(q)
+    qc = unstack(check_last_dim(q, 8, "q"))
+    pc = unstack(check_last_dim(p, 3, "p"))
+    rotated = quat._rotate_c(qc[:4], pc)
+    return stack([a + b for a, b in zip(rotated, _translation_c(qc), strict=True)])
 
 
 def from_twist(xi: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 8"]:
@@ -263,7 +287,8 @@ def spatial_twist(
     """Spatial twist ``ξ = (ω, v_O)`` of a moving pose, from ``q̂̇ = ½ ξ ∘ q̂``: ``ξ = 2 q̂̇ ∘ q̂*``."""
     q = check_last_dim(q, 8, "q")
     q_dot = check_last_dim(q_dot, 8, "q_dot")
-    return to_twist(2.0 * _mul(q_dot, _conj(q)))
+    xi = _mul_c(unstack(q_dot), _conj_c(unstack(q)))
+    return stack([2.0 * xi[i] for i in (1, 2, 3, 5, 6, 7)])
 
 
 def integrate(
@@ -272,19 +297,26 @@ def integrate(
     """Pose after moving with the constant spatial twist ``ξ`` for ``dt``: ``exp(dt ξ) ∘ q̂``."""
     q = check_last_dim(q, 8, "q")
     xi = check_last_dim(xi, 6, "xi")
-    return _mul(_exp(jnp.asarray(dt, dtype=xi.dtype)[..., None] * xi), q)
+    dt = jnp.asarray(dt, dtype=xi.dtype)
+    return stack(_mul_c(_exp_c(tuple(dt * x for x in unstack(xi))), unstack(q)))
+
+
+def _log_c(q: tuple) -> tuple:
+    q = _shortest_c(q)
+    w, rv = q[0], q[1:4]
+    t = _translation_c(q)
+    c1, k, g, _ = quat._log_coefficients(w, dot_c(rv, rv))
+    om = tuple(c1 * x for x in rv)
+    # v = dℓ + θm written without ℓ or m (smooth at θ = 0; math.md §3):
+    # v = (θ/2)cot(θ/2) t + (1 − (θ/2)cot(θ/2))/θ² (t·ω) ω − ½ ω × t.
+    gt = g * dot_c(t, om)
+    wt = cross_c(om, t)
+    v = tuple(k * ti + gt * oi - 0.5 * ci for ti, oi, ci in zip(t, om, wt, strict=True))
+    return (*om, *v)
 
 
 def _log(q: Array) -> Array:
-    q = _shortest(q)
-    r = q[..., :4]
-    t = _translation(q)
-    c1, k, g, _ = quat._log_coefficients(r)
-    omega = c1[..., None] * r[..., 1:]
-    # v = dℓ + θm written without ℓ or m (smooth at θ = 0; math.md §3):
-    # v = (θ/2)cot(θ/2) t + (1 − (θ/2)cot(θ/2))/θ² (t·ω) ω − ½ ω × t.
-    v = k[..., None] * t + (g * dot(t, omega))[..., None] * omega - 0.5 * cross(omega, t)
-    return jnp.concatenate([omega, v], axis=-1)
+    return stack(_log_c(unstack(q)))
 
 
 def log(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
@@ -297,16 +329,23 @@ def log(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
     return _log(check_last_dim(q, 8, "q"))
 
 
-def _exp(xi: Array) -> Array:
-    omega, v = xi[..., :3], xi[..., 3:]
-    c, a, b = quat._exp_coefficients(dot(omega, omega))
-    wv = dot(omega, v)
+def _exp_c(xi: tuple) -> tuple:
+    om, v = xi[:3], xi[3:]
+    c, a, b = quat._exp_coefficients(dot_c(om, om))
+    wv = dot_c(om, v)
     # r = cos(θ/2) + ℓ sin(θ/2); s = −(d/2)sin(θ/2) + ℓ(d/2)cos(θ/2) + m sin(θ/2) (eq. 11),
     # in terms of ω = θℓ, v = dℓ + θm: a = sin(θ/2)/θ, b = (½cos(θ/2) − a)/θ².
-    r = jnp.concatenate([c[..., None], a[..., None] * omega], axis=-1)
-    s_w = -0.5 * a * wv
-    s_v = a[..., None] * v + (b * wv)[..., None] * omega
-    return jnp.concatenate([r, s_w[..., None], s_v], axis=-1)
+    bwv = b * wv
+    return (
+        c,
+        *(a * o for o in om),
+        -0.5 * a * wv,
+        *(a * vi + bwv * o for vi, o in zip(v, om, strict=True)),
+    )
+
+
+def _exp(xi: Array) -> Array:
+    return stack(_exp_c(unstack(xi)))
 
 
 def exp(xi: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 8"]:
@@ -346,33 +385,37 @@ def screw_parameters(q: Float[ArrayLike, "*b 8"]) -> ScrewParameters:
     The moment grows like ``1/θ`` as a rotation vanishes about an offset axis (the axis moves to
     infinity); quantities that stay smooth there, such as ``θ m``, are better taken from ``log``.
     """
-    q = check_last_dim(q, 8, "q")
-    q = _shortest(q)
-    r = q[..., :4]
-    w, rv = r[..., 0], r[..., 1:]
-    t = _translation(q)
-    n2 = dot(rv, rv)
-    rotating = n2 > tiny(q.dtype)
+    qc = _shortest_c(unstack(check_last_dim(q, 8, "q")))
+    w, rv = qc[0], qc[1:4]
+    t = _translation_c(qc)
+    n2 = dot_c(rv, rv)
+    rotating = n2 > tiny(n2.dtype)
     n = jnp.sqrt(jnp.where(rotating, n2, 1.0))
     theta = 2.0 * jnp.arctan2(jnp.where(rotating, n, 0.0), w)
     # Rotation branch.
-    l_rot = rv / n[..., None]
-    d_rot = dot(t, l_rot)
-    t_perp = t - d_rot[..., None] * l_rot
-    cot_half = w / n
-    m_rot = 0.5 * cot_half[..., None] * t_perp - 0.5 * cross(l_rot, t)
+    inv_n = 1.0 / n
+    l_rot = tuple(x * inv_n for x in rv)
+    d_rot = dot_c(t, l_rot)
+    half_cot = 0.5 * w * inv_n
+    lt = cross_c(l_rot, t)
+    m_rot = tuple(
+        half_cot * (ti - d_rot * li) - 0.5 * ci for ti, li, ci in zip(t, l_rot, lt, strict=True)
+    )
     # Pure-translation branch (and zero motion).
-    t2 = dot(t, t)
-    moving = t2 > smallest_normal(q.dtype)
+    t2 = dot_c(t, t)
+    moving = t2 > smallest_normal(t2.dtype)
     d_tr = safe_sqrt(t2)
-    e_z = jnp.asarray([0.0, 0.0, 1.0], dtype=q.dtype)
-    l_tr = jnp.where(moving[..., None], t / jnp.where(moving, d_tr, 1.0)[..., None], e_z)
-    rot3 = rotating[..., None]
+    inv_d = 1.0 / jnp.where(moving, d_tr, 1.0)
+    l_tr = (
+        jnp.where(moving, t[0] * inv_d, 0.0),
+        jnp.where(moving, t[1] * inv_d, 0.0),
+        jnp.where(moving, t[2] * inv_d, 1.0),  # zero motion: ℓ = (0, 0, 1)
+    )
     return ScrewParameters(
         theta=theta,
         d=jnp.where(rotating, d_rot, d_tr),
-        l=jnp.where(rot3, l_rot, l_tr),
-        m=jnp.where(rot3, m_rot, jnp.zeros_like(m_rot)),
+        l=stack([jnp.where(rotating, a, b) for a, b in zip(l_rot, l_tr, strict=True)]),
+        m=stack([jnp.where(rotating, mi, 0.0) for mi in m_rot]),
     )
 
 
@@ -404,7 +447,7 @@ def power(q: Float[ArrayLike, "*b 8"], tau: Float[ArrayLike, "*b"]) -> Float[Arr
     """``q̂^τ = exp(τ ln q̂)``: the screw motion scaled to a fraction τ (shortest path)."""
     q = check_last_dim(q, 8, "q")
     tau = jnp.asarray(tau, dtype=q.dtype)
-    return _exp(tau[..., None] * _log(q))
+    return stack(_exp_c(tuple(tau * x for x in _log_c(unstack(q)))))
 
 
 def sclerp(
@@ -414,7 +457,10 @@ def sclerp(
     a constant spatial twist (a single screw motion) in between."""
     q0 = check_last_dim(q0, 8, "q0")
     q1 = check_last_dim(q1, 8, "q1")
-    return _mul(power(_mul(q1, _conj(q0)), tau), q0)
+    tau = jnp.asarray(tau, dtype=jnp.result_type(q0, q1))
+    c0 = unstack(q0)
+    rel = _mul_c(unstack(q1), _conj_c(c0))
+    return stack(_mul_c(_exp_c(tuple(tau * x for x in _log_c(rel))), c0))
 
 
 def error(q_desired: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
@@ -424,5 +470,4 @@ def error(q_desired: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> F
     """
     q_desired = check_last_dim(q_desired, 8, "q_desired")
     q = check_last_dim(q, 8, "q")
-    e = _mul(q_desired, _conj(q))
-    return _shortest(e)
+    return stack(_shortest_c(_mul_c(unstack(q_desired), _conj_c(unstack(q)))))

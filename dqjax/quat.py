@@ -10,7 +10,15 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Float
 
-from dqjax._numerics import check_last_dim, cross, dot, safe_sqrt, small_threshold
+from dqjax._numerics import (
+    check_last_dim,
+    cross_c,
+    dot_c,
+    safe_sqrt,
+    small_threshold,
+    stack,
+    unstack,
+)
 
 __all__ = [
     "identity",
@@ -32,12 +40,36 @@ def identity(batch_shape: tuple[int, ...] = (), dtype=None) -> Float[Array, "*b 
     return q.at[..., 0].set(1.0)
 
 
+# Component-level helpers: quaternions as 4-tuples of arrays (...), vectors as 3-tuples.
+
+
+def _mul_c(p: tuple, q: tuple) -> tuple:
+    """Hamilton product on component tuples (eq. 5)."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
+def _conj_c(q: tuple) -> tuple:
+    w, x, y, z = q
+    return (w, -x, -y, -z)
+
+
+def _rotate_c(q: tuple, v: tuple) -> tuple:
+    # v' = v + 2w (u × v) + 2 u × (u × v), u the vector part: cheaper than two products.
+    w, u = q[0], q[1:]
+    uv = cross_c(u, v)
+    uuv = cross_c(u, uv)
+    return tuple(vi + 2.0 * (w * a + b) for vi, a, b in zip(v, uv, uuv, strict=True))
+
+
 def _mul(p: Array, q: Array) -> Array:
-    pw, pv = p[..., :1], p[..., 1:]
-    qw, qv = q[..., :1], q[..., 1:]
-    w = pw * qw - dot(pv, qv, keepdims=True)
-    v = pw * qv + qw * pv + cross(pv, qv)
-    return jnp.concatenate([w, v], axis=-1)
+    return stack(_mul_c(unstack(p), unstack(q)))
 
 
 def multiply(p: Float[ArrayLike, "*b 4"], q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
@@ -55,10 +87,7 @@ def conjugate(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
 
 
 def _rotate(q: Array, v: Array) -> Array:
-    # v' = v + 2w (u × v) + 2 u × (u × v), u the vector part: cheaper than two products.
-    w, u = q[..., :1], q[..., 1:]
-    uv = cross(u, v)
-    return v + 2.0 * (w * uv + cross(u, uv))
+    return stack(_rotate_c(unstack(q), unstack(v)))
 
 
 def rotate(q: Float[ArrayLike, "*b 4"], v: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
@@ -69,17 +98,27 @@ def rotate(q: Float[ArrayLike, "*b 4"], v: Float[ArrayLike, "*b 3"]) -> Float[Ar
 def from_axis_angle(axis: Float[ArrayLike, "*b 3"], angle: Float[ArrayLike, "*b"]) -> Array:
     """Rotation by ``angle`` (rad) about the unit vector ``axis``: ``(cos(θ/2), sin(θ/2) axis)``."""
     axis = check_last_dim(axis, 3, "axis")
-    half = 0.5 * jnp.asarray(angle, dtype=axis.dtype)[..., None]
-    return jnp.concatenate([jnp.cos(half), jnp.sin(half) * axis], axis=-1)
+    half = 0.5 * jnp.asarray(angle, dtype=axis.dtype)
+    sin = jnp.sin(half)
+    return stack([jnp.cos(half), *(sin * a for a in unstack(axis))])
+
+
+def _negative_hemisphere_c(w: Array, x: Array, y: Array, z: Array) -> Array:
+    """Mask ``(...)`` of quaternions to negate for the canonical sign: ``w < 0``, or, at exactly
+    ``w = 0`` (θ = π), the first non-zero of ``(x, y, z)`` negative. So ``q`` and ``−q`` always
+    map to the same representative."""
+    tie = (x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))
+    return (w < 0) | ((w == 0) & tie)
 
 
 def _negative_hemisphere(q: Array) -> Array:
-    """``(..., 1)`` mask of quaternions to negate for the canonical sign: ``w < 0``, or, at exactly
-    ``w = 0`` (θ = π), the first non-zero of ``(x, y, z)`` negative. So ``q`` and ``−q`` always
-    map to the same representative."""
-    w, x, y, z = (q[..., i : i + 1] for i in range(4))
-    tie = (x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))
-    return (w < 0) | ((w == 0) & tie)
+    """``(..., 1)`` mask of ``_negative_hemisphere_c`` for quaternion arrays ``(..., 4)``."""
+    return _negative_hemisphere_c(*unstack(q[..., :4]))[..., None]
+
+
+def _flip_c(neg: Array, components: tuple) -> tuple:
+    """Negate every component where ``neg``."""
+    return tuple(jnp.where(neg, -c, c) for c in components)
 
 
 def _shortest(q: Array) -> Array:
@@ -95,8 +134,8 @@ def shortest(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
     return _shortest(check_last_dim(q, 4, "q"))
 
 
-def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
-    """Coefficients of the rotation logarithm for a quaternion with ``w ≥ 0``.
+def _log_coefficients(w: Array, n2: Array) -> tuple[Array, Array, Array, Array]:
+    """Coefficients of the rotation logarithm of a quaternion with ``w ≥ 0`` and ``n2 = ‖v‖²``.
 
     With ``h = θ/2 = atan2(‖v‖, w)`` returns ``(c1, k, g, theta)`` such that the rotation vector is
     ``θℓ = c1 v``, ``k = h cot h`` and ``g = (1 − k)/θ²`` (used by the dual-quaternion log, eq. 16).
@@ -104,22 +143,20 @@ def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
     The closed forms depend on ``v/‖v‖`` and ``atan2`` only, so a slightly non-unit input (float32
     drift) still yields the angle and axis of its direction.
     """
-    w, v = q[..., 0], q[..., 1:]
-    n2 = dot(v, v)
-    w2 = w * w
-    small = n2 < small_threshold(q.dtype) * w2
+    small = n2 < small_threshold(n2.dtype) * (w * w)
     # Large branch, fed safe values where the small branch is taken.
     n_l = jnp.sqrt(jnp.where(small, 1.0, n2))
     w_l = jnp.where(small, 1.0, w)
     h_l = jnp.arctan2(n_l, w_l)
-    c1_l = 2.0 * h_l / n_l
-    k_l = h_l * w_l / n_l
+    h_over_n = h_l / n_l
+    c1_l = 2.0 * h_over_n
+    k_l = w_l * h_over_n
     g_l = (1.0 - k_l) / (4.0 * jnp.where(small, 1.0, h_l * h_l))
     # Small branch: atan(ρ)/ρ = 1 − ρ²/3 + ρ⁴/5; g = 1/12 + h²/180 + h⁴/1890.
-    w_s = jnp.where(small, w, 1.0)
-    rho2 = jnp.where(small, n2 / (w_s * w_s), 0.0)
+    inv_w = 1.0 / jnp.where(small, w, 1.0)
+    rho2 = jnp.where(small, n2 * inv_w * inv_w, 0.0)
     k_s = 1.0 - rho2 / 3.0 + rho2 * rho2 / 5.0
-    c1_s = 2.0 * k_s / w_s
+    c1_s = 2.0 * k_s * inv_w
     h2_s = k_s * k_s * rho2  # h = atan(ρ) = k ρ: as accurate as k (the series in h² is not)
     g_s = 1.0 / 12.0 + h2_s / 180.0 + h2_s * h2_s / 1890.0
     c1 = jnp.where(small, c1_s, c1_l)
@@ -131,9 +168,10 @@ def _log_coefficients(q: Array) -> tuple[Array, Array, Array, Array]:
 
 def log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     """Rotation vector ``θℓ`` of a unit quaternion along the shortest path, θ ∈ [0, π]."""
-    q = _shortest(check_last_dim(q, 4, "q"))
-    c1, _, _, _ = _log_coefficients(q)
-    return c1[..., None] * q[..., 1:]
+    c = unstack(check_last_dim(q, 4, "q"))
+    w, x, y, z = _flip_c(_negative_hemisphere_c(*c), c)
+    c1, _, _, _ = _log_coefficients(w, x * x + y * y + z * z)
+    return stack([c1 * x, c1 * y, c1 * z])
 
 
 def _exp_coefficients(theta2: Array) -> tuple[Array, Array, Array]:
@@ -159,21 +197,21 @@ def _exp_coefficients(theta2: Array) -> tuple[Array, Array, Array]:
 
 def exp(omega: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 4"]:
     """Unit quaternion of the rotation vector ``ω = θℓ``: ``(cos(θ/2), sin(θ/2) ℓ)``."""
-    omega = check_last_dim(omega, 3, "omega")
-    c, a, _ = _exp_coefficients(dot(omega, omega))
-    return jnp.concatenate([c[..., None], a[..., None] * omega], axis=-1)
+    om = unstack(check_last_dim(omega, 3, "omega"))
+    c, a, _ = _exp_coefficients(dot_c(om, om))
+    return stack([c, *(a * o for o in om)])
 
 
 def to_matrix(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3 3"]:
     """3×3 rotation matrix of a unit quaternion (columns: the rotated base axes)."""
     q = check_last_dim(q, 4, "q")
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    w, x, y, z = unstack(q)
     rows = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+    return stack([e for row in rows for e in row]).reshape(*q.shape[:-1], 3, 3)
 
 
 def from_matrix(R: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
