@@ -45,6 +45,7 @@ from dqjax.controllers import Controller, get_controller
 __all__ = [
     "Objective",
     "objective",
+    "value_and_grad",
     "to_params",
     "to_gains",
     "TuneResult",
@@ -113,7 +114,7 @@ def to_params(gains: Mapping[str, Any]) -> dict[str, Array]:
         arr = np.asarray(value, dtype=float)
         if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
             raise ValueError(f"gain {name!r} must be finite and > 0 to be tuned, got {value!r}")
-        params[name] = jnp.log(jnp.asarray(value))
+        params[name] = jnp.log(jnp.asarray(arr))
     return params
 
 
@@ -363,10 +364,54 @@ def objective(
         dt,
         tuple(params),
     )
+    # Cast to the trials' dtype (strongly typed), so that Python floats and arrays of the same
+    # values hit the same compiled function.
+    params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
     total, means = _objective_jit(
         params, fixed, chain, q0, goal, weights=weights, backend=backend, **static
     )
     return (total, means) if return_terms else total
+
+
+def value_and_grad(
+    params: Mapping[str, Array],
+    chain,
+    controller: str | Controller,
+    q0,
+    goal,
+    *,
+    fixed_gains: Mapping[str, Any] | None = None,
+    plant: str = "ideal",
+    plant_options: Mapping[str, Any] | None = None,
+    dt: float = 1.0 / 970.0,
+    steps: int = 2000,
+    chunk: int | None = None,
+    weights: Objective = Objective(),
+    backend: str = "dq",
+):
+    """``(objective, gradient with respect to params)`` with the arguments of :func:`objective`.
+
+    Uses one compiled function per configuration (cached), the one :func:`tune` calls; equal to
+    ``jax.value_and_grad(objective)`` (which compiles a separate, differentiated copy).
+    """
+    q0, goal, fixed, static = _resolve(
+        chain,
+        controller,
+        q0,
+        goal,
+        fixed_gains,
+        plant,
+        plant_options,
+        steps,
+        chunk,
+        dt,
+        tuple(params),
+    )
+    params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
+    (total, _), grads = _value_and_grad_jit(
+        params, fixed, chain, q0, goal, weights=weights, backend=backend, **static
+    )
+    return total, grads
 
 
 @dataclasses.dataclass(frozen=True)
@@ -478,14 +523,8 @@ def tune(
         backend=backend,
     )
 
-    def value_and_grad(p, q0, goal, fixed=fixed):
-        q0, goal, fixed_arr, static = _resolve(
-            chain, controller, q0, goal, fixed, plant, plant_options, steps, None, dt, tuple(p)
-        )
-        (value, _), grads = _value_and_grad_jit(
-            p, fixed_arr, chain, q0, goal, weights=weights, backend=backend, **static
-        )
-        return value, grads
+    def loss_and_grad(p, q0, goal):
+        return value_and_grad(p, chain, controller, q0, goal, **common)
 
     @jax.jit
     def update(p, s, g):
@@ -505,7 +544,7 @@ def tune(
         q0, goal = _sample(sampler, chain, jax.random.fold_in(key_train, it), batch_size)
         q0 = q0.astype(dtype)
         tic = time.perf_counter()
-        value, grads = value_and_grad(params, q0, goal.astype(dtype))
+        value, grads = loss_and_grad(params, q0, goal.astype(dtype))
         value = float(value)
         if not math.isfinite(value):
             raise FloatingPointError(f"the objective became {value} at iteration {it}")
@@ -564,7 +603,6 @@ def grid_search(
     goal,
     *,
     fixed_gains: Mapping[str, Any] | None = None,
-    batch_points: int = 8,
     **kwargs,
 ):
     """Evaluate :func:`objective` (forward only) at every point of a grid of gains.
@@ -572,7 +610,6 @@ def grid_search(
     Args:
         grid: ``{gain: values}``; the grid is their Cartesian product.
         q0, goal: the trials (all points use the same ones).
-        batch_points: grid points evaluated together in one vmapped call.
         kwargs: as for :func:`objective`.
 
     Returns:
@@ -585,30 +622,24 @@ def grid_search(
 
     controller = get_controller(controller)
     names = list(grid)
-    points = list(itertools.product(*(list(grid[n]) for n in names)))
-    if not points:
+    if not names or any(len(grid[n]) == 0 for n in names):
         raise ValueError("grid must have at least one value per gain")
-    dtype = jnp.asarray(q0).dtype
-    log_points = np.log(np.asarray(points, dtype=float))
-
-    def one(p_vec, q0, goal):
-        p = {n: p_vec[i] for i, n in enumerate(names)}
-        return objective(
-            p, chain, controller, q0, goal, fixed_gains=fixed_gains, return_terms=True, **kwargs
-        )
-
-    batched = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    points = list(itertools.product(*(list(grid[n]) for n in names)))
     rows = []
-    for start in range(0, len(points), batch_points):
-        chunk = log_points[start : start + batch_points]
-        pad = batch_points - len(chunk)
-        padded = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)]) if pad else chunk
-        totals, terms = batched(jnp.asarray(padded, dtype), q0, goal)
-        for i in range(len(chunk)):
-            row = dict(zip(names, points[start + i], strict=True))
-            row["objective"] = float(totals[i])
-            row.update({k: float(v[i]) for k, v in terms.items()})
-            rows.append(row)
+    for point in points:
+        gains = dict(zip(names, point, strict=True))
+        # Every point reuses one compiled function: the grid's gains are passed as parameters.
+        total, terms = objective(
+            to_params(gains),
+            chain,
+            controller,
+            q0,
+            goal,
+            fixed_gains=fixed_gains,
+            return_terms=True,
+            **kwargs,
+        )
+        rows.append({**gains, "objective": float(total), **{k: float(v) for k, v in terms.items()}})
     df = pd.DataFrame(rows).sort_values("objective", ignore_index=True)
     n_trials = int(np.prod(jnp.broadcast_shapes(jnp.shape(q0)[:-1], jnp.shape(goal)[:-1])))
     df.attrs["n_rollouts"] = len(points) * n_trials

@@ -69,13 +69,18 @@ CASES = [
 ]
 
 
+COMMON = dict(dt=DT, steps=STEPS, weights=WEIGHTS)
+
+
 def _loss(controller, plant, q0, goal):
     def f(params):
-        return tuning.objective(
-            params, CHAIN, controller, q0, goal, plant=plant, dt=DT, steps=STEPS, weights=WEIGHTS
-        )
+        return tuning.objective(params, CHAIN, controller, q0, goal, plant=plant, **COMMON)
 
     return f
+
+
+def _value_and_grad(controller, plant, q0, goal, params):
+    return tuning.value_and_grad(params, CHAIN, controller, q0, goal, plant=plant, **COMMON)
 
 
 @pytest.mark.parametrize("controller,gains,plant", CASES)
@@ -83,8 +88,9 @@ def test_gradient_matches_central_differences_float64(controller, gains, plant):
     q0, goal = _trials(jnp.float64)
     params = tuning.to_params({k: np.float64(v) for k, v in gains.items()})
     f = _loss(controller, plant, q0, goal)
-    value, grads = jax.value_and_grad(f)(params)
+    value, grads = _value_and_grad(controller, plant, q0, goal, params)
     assert np.isfinite(float(value)) and float(value) > 0
+    np.testing.assert_allclose(float(value), float(f(params)), rtol=1e-12)
     h = 1e-5
     for name in params:
         up = {**params, name: params[name] + h}
@@ -104,7 +110,7 @@ def test_gradients_finite_at_edge_cases(controller, gains, plant, dtype):
     # goal = start, a pure translation and two normal goals checks them all.
     q0, goal = _edge_trials(dtype)
     params = {k: jnp.asarray(np.log(v), dtype) for k, v in gains.items()}
-    value, grads = jax.value_and_grad(_loss(controller, plant, q0, goal))(params)
+    value, grads = _value_and_grad(controller, plant, q0, goal, params)
     assert np.isfinite(float(value)) and value.dtype == dtype
     for name, g in grads.items():
         assert np.isfinite(float(g)), name
@@ -192,7 +198,6 @@ def test_grid_search_counts_rollouts_and_finds_the_minimum():
         grid,
         q0,
         goal,
-        batch_points=4,
         plant="lag",
         dt=DT,
         steps=STEPS,
@@ -207,3 +212,16 @@ def test_grid_search_counts_rollouts_and_finds_the_minimum():
         )
         np.testing.assert_allclose(row["objective"], float(direct), rtol=1e-9)
     assert df["objective"].is_monotonic_increasing
+
+
+def test_second_call_with_new_values_does_not_recompile():
+    q0, goal = _trials(jnp.float64)
+    params = tuning.to_params(CASES[0][1])
+    _value_and_grad("proportional", "lag", q0, goal, params)
+    size = tuning._value_and_grad_jit._cache_size()
+    other = {k: v + 0.1 for k, v in params.items()}
+    q1, goal1 = _trials(jnp.float64, seed=5)
+    _value_and_grad("proportional", "lag", q1, goal1, other)
+    # Python floats instead of arrays: cast to the trials' dtype, still the same entry.
+    _value_and_grad("proportional", "lag", q1, goal1, {k: float(v) for k, v in params.items()})
+    assert tuning._value_and_grad_jit._cache_size() == size
