@@ -110,7 +110,7 @@ def _mul(p: Array, q: Array) -> Array:
 
 
 def multiply(p: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
-    """Dual-quaternion product ``p̂ ∘ q̂ = p_r q_r + ε(p_r q_s + p_s q_r)`` (eqs. 3, 5).
+    """Dual-quaternion product ``p̂ ∘ q̂ = p_r q_r + ε(p_r q_s + p_s q_r)`` (eqs. 2, 5).
 
     For poses, ``multiply(T_a_b, T_b_c) = T_a_c``.
     """
@@ -142,7 +142,7 @@ def inverse(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
 
 
 def norm(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 2"]:
-    """Dual norm ``‖q̂‖ = ‖r‖ + ε ⟨r, s⟩/‖r‖`` (eq. 8) as a dual number ``(..., 2)``.
+    """Dual norm ``‖q̂‖ = ‖r‖ + ε ⟨r, s⟩/‖r‖`` (eq. 6) as a dual number ``(..., 2)``.
 
     A unit dual quaternion has norm ``1 + ε0``.
     """
@@ -150,7 +150,7 @@ def norm(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 2"]:
 
 
 def normalize(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
-    """The nearest unit dual quaternion in the sense of eq. 9: ``q̂/‖q̂‖``.
+    """The nearest unit dual quaternion in the sense of eq. 10: ``q̂/‖q̂‖``.
 
     The real part is scaled to unit length and the dual part's component along it removed.
     """
@@ -166,7 +166,7 @@ def _default_atol(dtype) -> float:
 def is_unit(q: Float[ArrayLike, "*b 8"], atol: float | None = None) -> Bool[Array, "*b"]:
     """Whether each ``q̂`` is a finite unit dual quaternion.
 
-    Unit means ``|‖r‖² − 1| ≤ atol`` and ``|⟨r, s⟩| ≤ atol`` (``‖q̂‖ = 1 + ε0``, eq. 8).
+    Unit means ``|‖r‖² − 1| ≤ atol`` and ``|⟨r, s⟩| ≤ atol`` (``‖q̂‖ = 1 + ε0``, eq. 6).
 
     ``atol`` defaults to ``eps^(2/3)`` of the dtype (2.4e-5 in float32, 3.7e-11 in float64).
     """
@@ -284,7 +284,11 @@ def to_twist(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
 def spatial_twist(
     q: Float[ArrayLike, "*b 8"], q_dot: Float[ArrayLike, "*b 8"]
 ) -> Float[Array, "*b 6"]:
-    """Spatial twist ``ξ = (ω, v_O)`` of a moving pose, from ``q̂̇ = ½ ξ ∘ q̂``: ``ξ = 2 q̂̇ ∘ q̂*``."""
+    """Spatial twist ``ξ = (ω, v_O)`` of a moving pose, from ``q̂̇ = ½ ξ ∘ q̂``: ``ξ = 2 q̂̇ ∘ q̂*``.
+
+    The base-frame form of eq. 18 (the paper writes the body-frame ``q̂̇ = ½ q̂ ∘ ξ``).
+    ``q, q_dot``: ``(..., 8)``; returns ``(..., 6)`` ordered ``(ω, v_O)``.
+    """
     q = check_last_dim(q, 8, "q")
     q_dot = check_last_dim(q_dot, 8, "q_dot")
     xi = _mul_c(unstack(q_dot), _conj_c(unstack(q)))
@@ -320,11 +324,12 @@ def _log(q: Array) -> Array:
 
 
 def log(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
-    """Screw logarithm ``2 ln q̂ = θℓ + ε(dℓ + θm)`` (eqs. 16–17) as the 6-vector ``(θℓ, dℓ + θm)``.
+    """Screw logarithm ``2 ln q̂ = θℓ + ε(dℓ + θm)`` (eq. 12) as the 6-vector ``(θℓ, dℓ + θm)``.
 
     Shortest path (θ ∈ [0, π]; ``q̂`` and ``−q̂`` give the same result). Equals the se(3) matrix
     logarithm of the pose: ``ω`` and the velocity ``v`` of the point at the origin that reach it in
     unit time. Pure translation gives ``(0, t)``; zero motion gives 0. Input must be unit.
+    Its dual-vector norm is ``θ + ε d`` (eq. 16, Remark 1).
     """
     return _log(check_last_dim(q, 8, "q"))
 

@@ -63,7 +63,7 @@ def split(a: Array) -> tuple[Array, Array]:
 
 
 def multiply(a: Float[ArrayLike, "*b 2"], b: Float[ArrayLike, "*b 2"]) -> Float[Array, "*b 2"]:
-    """Dual-number product (eq. 3).
+    """Dual-number product (eq. 2).
 
     ``(a_r + ε a_t)(b_r + ε b_t) = a_r b_r + ε(a_r b_t + a_t b_r)``.
     """
@@ -87,7 +87,7 @@ def divide(a: Float[ArrayLike, "*b 2"], b: Float[ArrayLike, "*b 2"]) -> Float[Ar
 
 
 def scale(s: Float[ArrayLike, "*b 2"], a: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2n"]:
-    """Dual number ``(..., 2)`` times dual vector ``(..., 2n)``.
+    """Dual number ``(..., 2)`` times dual vector ``(..., 2n)`` (eq. 3).
 
     ``(s_r + ε s_t)(a_r + ε a_t) = s_r a_r + ε(s_r a_t + s_t a_r)``.
     """
@@ -105,14 +105,14 @@ def inner(a: Float[ArrayLike, "*b 2n"], b: Float[ArrayLike, "*b 2n"]) -> Float[A
 
 
 def vector_norm(a: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2"]:
-    """Dual-vector norm (eq. 8), ``a_r ≠ 0``: ``‖â‖ = ‖a_r‖ + ε ⟨a_r, a_t⟩/‖a_r‖``."""
+    """Dual-vector norm (eq. 6), ``a_r ≠ 0``: ``‖â‖ = ‖a_r‖ + ε ⟨a_r, a_t⟩/‖a_r‖``."""
     ar, at = split(as_float(a, "a"))
     nr = safe_norm(ar)
     return jnp.stack([nr, dot(ar, at) * _safe_inverse(nr)], axis=-1)
 
 
 def normalize(a: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2n"]:
-    """Unit dual vector (eq. 9), ``a_r ≠ 0``:
+    """Unit dual vector (eq. 10), ``a_r ≠ 0``:
     ``â/‖â‖ = a_r/‖a_r‖ + ε (a_t ‖a_r‖² − a_r ⟨a_r, a_t⟩)/‖a_r‖³``.
 
     The result has ``‖a_r‖ = 1`` and ``⟨a_r, a_t⟩ = 0``: for a dual quaternion, a unit one.
@@ -126,7 +126,7 @@ def normalize(a: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2n"]:
 
 
 def odot(a: Float[ArrayLike, "*b 2n"], b: Float[ArrayLike, "*b 2n"]) -> Float[Array, "*b 2n"]:
-    """The bi-operator ⊙ (eq. 10): ``â ⊙ b̂ = a_r b_r + ε a_t b_t``, component-wise.
+    """The bi-operator ⊙ (eq. 9): ``â ⊙ b̂ = a_r b_r + ε a_t b_t``, component-wise.
 
     Dual numbers ``(..., 2)`` are dual vectors with ``n = 1``, so this also serves them.
     """

@@ -138,7 +138,7 @@ def _log_coefficients(w: Array, n2: Array) -> tuple[Array, Array, Array, Array]:
     """Coefficients of the rotation logarithm of a quaternion with ``w ≥ 0`` and ``n2 = ‖v‖²``.
 
     With ``h = θ/2 = atan2(‖v‖, w)`` returns ``(c1, k, g, theta)`` such that the rotation vector is
-    ``θℓ = c1 v``, ``k = h cot h`` and ``g = (1 − k)/θ²`` (used by the dual-quaternion log, eq. 16).
+    ``θℓ = c1 v``, ``k = h cot h`` and ``g = (1 − k)/θ²`` (used by the dual-quaternion log, eq. 12).
     Near ``θ = 0`` Taylor series in ``ρ² = ‖v‖²/w²`` replace the closed forms (double where).
     The closed forms depend on ``v/‖v‖`` and ``atan2`` only, so a slightly non-unit input (float32
     drift) still yields the angle and axis of its direction.
