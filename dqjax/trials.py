@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 import warnings
 from typing import Any, Literal, NamedTuple
 
@@ -140,9 +141,9 @@ class Trials:
 
 
 def _kin():
-    from dqjax import kinematics  # imported lazily: the kinematics package loads MuJoCo
-
-    return kinematics
+    # the kinematics package, imported lazily (it loads MuJoCo); by module path, because the
+    # top-level package may re-export a function of the same name (`dqjax.kinematics(...)`)
+    return importlib.import_module("dqjax.kinematics")
 
 
 def _dtype(dtype):

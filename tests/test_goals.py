@@ -160,10 +160,11 @@ def test_smooth_transition_arc_matches_closed_form(tilt, dtype):
     )
     d = np.linalg.norm(pd - p0)
     centre_2d, r_closed, bulge = (np.asarray(v) for v in goals.arc_geometry(d, tilt))
-    np.testing.assert_allclose(np.linalg.norm(cc - a), r_closed, rtol=1e-6)
-    np.testing.assert_allclose(cc, centre, atol=1e-6)
+    tol_cc = 1e-6 if dtype == "float64" else 1e-4  # three float32 points: cancellation
+    np.testing.assert_allclose(np.linalg.norm(cc - a), r_closed, rtol=tol_cc)
+    np.testing.assert_allclose(cc, centre, atol=tol_cc)
     u = (pd - p0) / d
-    np.testing.assert_allclose([(cc - p0) @ u, (cc - p0) @ y], centre_2d, atol=1e-6)
+    np.testing.assert_allclose([(cc - p0) @ u, (cc - p0) @ y], centre_2d, atol=tol_cc)
     # the bulge: largest distance from the chord, towards +y, at the middle
     off = (path - p0) @ y
     np.testing.assert_allclose(off.max(), bulge, atol=tol)

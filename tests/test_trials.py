@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dqjax import dq
 from dqjax import trials as T
@@ -45,8 +46,8 @@ def pose_errors(chain, q, goal):
     p, R = mj_pose(chain, q)
     Rg = np.asarray(dq.to_matrix(goal))[:3, :3]
     pg = np.asarray(dq.translation(goal))
-    cos = np.clip((np.trace(Rg @ R.T) - 1) / 2, -1, 1)
-    return np.linalg.norm(p - pg), np.arccos(cos)
+    # the rotation angle of Rg Rᵀ (scipy: accurate near 0, unlike arccos of the trace)
+    return np.linalg.norm(p - pg), Rotation.from_matrix(Rg @ R.T).magnitude()
 
 
 def test_reproducible_from_key(chain, screw_trials):
@@ -157,6 +158,18 @@ def test_configuration_goals(chain):
         pos, rot = pose_errors(chain, tr.q_goal[i], tr.goal[i])
         assert pos < 1e-9 and rot < 1e-6
     assert not np.allclose(tr.q0, tr.q_goal)
+
+
+def test_configuration_goals_float32(chain):
+    tr = T.configuration_goals(chain, jax.random.key(7), N, margin=0.2, dtype="float32")
+    assert tr.q0.dtype == jnp.float32 and tr.goal.dtype == jnp.float32
+    assert bool(np.all(tr.valid))
+    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
+    q = np.asarray(tr.q_goal, np.float64)
+    assert np.all((q >= lo + 0.2 - 1e-6) & (q <= hi - 0.2 + 1e-6))
+    for i in range(N):  # float32 forward kinematics vs MuJoCo C in float64
+        pos, rot = pose_errors(chain, q[i], np.asarray(tr.goal[i], np.float64))
+        assert pos < 1e-5 and rot < 1e-4
 
 
 @pytest.mark.parametrize("task, joint", [(T.task1, 3), (T.task2, 4)])
