@@ -294,8 +294,12 @@ def plot_joint_motion(
     joints: Mapping[str, np.ndarray],
     *,
     colors: Mapping[str, str] | None = None,
+    xlabel: bool = True,
+    legend: bool = True,
+    min_range: float = 0.01,
 ):
-    """Joint angles over time, one axis per joint (``joints[label]`` of shape ``(T, n)``)."""
+    """Joint motion ``q_i(t) − q_i(0)`` over time, one axis per joint (``joints[label]`` of shape
+    ``(T, n)``); each axis spans at least ``±min_range`` rad."""
     for i, (label, q) in enumerate(joints.items()):
         q = np.asarray(q)
         color = (colors or {}).get(label, f"C{i % 10}")
@@ -303,7 +307,13 @@ def plot_joint_motion(
             ax.plot(np.asarray(t), q[:, j] - q[0, j], color=color, label=label)
     for j, ax in enumerate(axes):
         ax.set_title(f"joint {j + 1}", fontsize=9)
-        ax.set_xlabel("time [s]")
+        if xlabel:
+            ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
+        lo, hi = ax.get_ylim()
+        if hi - lo < 2 * min_range:  # a joint that does not move: do not magnify rounding noise
+            mid = 0.5 * (lo + hi)
+            ax.set_ylim(mid - min_range, mid + min_range)
     axes[0].set_ylabel("q − q(0) [rad]")
-    axes[0].legend(fontsize=7)
+    if legend:
+        axes[0].legend(fontsize=7)

@@ -5,7 +5,8 @@ proportional twist law (31, k_r = k_t = 1), Controller 1 of Sjøberg–Egeland (
 proportional twist cosine law (47, k = 1) on the ideal plant, and compared with the ideal screw
 path ("screw extrapolation", math.md §7). Written to ``--out``: ``helical.png`` — (a) deviation
 from the screw path over time, (b) the error-screw norm, (c) the 3-D paths against the screw
-path; ``metrics.csv`` (one row per controller); ``summary.json``.
+path; ``metrics.csv`` (one row per controller; ``*_z1e-6``: the same run with the damping of the
+pseudo-inverse lowered from 1e-3 to 1e-6); ``summary.json``.
 """
 
 from __future__ import annotations
@@ -59,8 +60,19 @@ def main(argv=None) -> dict:
     for label, (ctrl, gains) in RUNS.items():
         rec = _common.record(chain, ctrl, gains, q0, goal, duration=duration, samples=samples)
         recs[label] = rec
+        # the same with a 1000× smaller damping of the pseudo-inverse (eq. 41; no recompile)
+        low = _common.record(
+            chain, ctrl, gains, q0, goal, duration=duration, samples=samples, damping=1e-6
+        )
         rows.append(
-            {"run": label, "controller": ctrl, **gains, **_common.scalar_metrics(rec.metrics)}
+            {
+                "run": label,
+                "controller": ctrl,
+                **gains,
+                **_common.scalar_metrics(rec.metrics),
+                "max_dev_screw_z1e-6": float(low.metrics["max_dev_screw"]),
+                "rms_dev_screw_z1e-6": float(low.metrics["rms_dev_screw"]),
+            }
         )
     table = pd.DataFrame(rows)
     _common.write_csv(args.out, "metrics.csv", table)
@@ -101,6 +113,7 @@ def main(argv=None) -> dict:
             r["run"]: {
                 "rms_dev_screw_m": r["rms_dev_screw"],
                 "max_dev_screw_m": r["max_dev_screw"],
+                "max_dev_screw_m_damping_1e-6": r["max_dev_screw_z1e-6"],
                 "t_converge_s": r["t_converge"],
                 "converged": r["converged"],
                 "final_err_norm": r["final_err_norm"],

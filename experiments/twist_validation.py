@@ -121,7 +121,9 @@ def main(argv=None) -> dict:
 
     # Fig. 4: joint motion
     n = runs[task_names[0], "proportional"].q.shape[-1]
-    fig, axes = plt.subplots(len(task_names), n, figsize=(2.1 * n, 2.6 * len(task_names)))
+    fig, axes = plt.subplots(
+        len(task_names), n, figsize=(2.2 * n, 2.7 * len(task_names)), constrained_layout=True
+    )
     axes = np.atleast_2d(axes)
     for j, task in enumerate(task_names):
         plotting.plot_joint_motion(
@@ -129,6 +131,8 @@ def main(argv=None) -> dict:
             runs[task, "proportional"].t,
             {CONTROLLERS[c]: runs[task, c].q for c in CONTROLLERS},
             colors={CONTROLLERS[c]: COLORS[c] for c in CONTROLLERS},
+            xlabel=j == len(task_names) - 1,
+            legend=j == 0,
         )
         axes[j, 0].set_ylabel(f"{task}\nq − q(0) [rad]")
     fig.suptitle("Joint motion per joint (Fig. 4)")
