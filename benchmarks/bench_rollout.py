@@ -91,9 +91,9 @@ def compile_time(chain, controller, dtype):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=4096)
-    p.add_argument("--mjx-batch", type=int, default=256, help="batch for the mjx backend")
+    p.add_argument("--mjx-batch", type=int, default=64, help="batch for the mjx backend")
     p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--mjx-steps", type=int, default=50)
+    p.add_argument("--mjx-steps", type=int, default=10)
     p.add_argument("--backends", nargs="+", default=["dq", "mjx"])
     p.add_argument("--controllers", nargs="+", default=["proportional", "decoupled"])
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])

@@ -368,17 +368,25 @@ def test_batch_shapes(chain, trials64, prop64):
     for name in r0.metrics:
         np.testing.assert_array_equal(np.asarray(r0.metrics[name]), np.asarray(r1.metrics[name])[0])
     # one start broadcast against a gain array of shape (2,)
+    # one start and goal broadcast against gain arrays of shape (6,) (the same compiled run as
+    # prop64): equal to running the start six times
+    ks = jnp.full(6, K)
     r2 = rollout(
         chain,
         "proportional",
-        {"k_r": jnp.asarray([K, 2 * K]), "k_t": K},
+        {"k_r": ks, "k_t": ks},
         q0[0],
         goal[0],
         dt=DT,
-        steps=200,
+        steps=STEPS,
         damping=DAMPING,
+        record_every=1,
     )
-    assert r2.metrics["path_length"].shape == (2,)
+    assert r2.metrics["path_length"].shape == (6,)
+    for name in prop64.metrics:
+        np.testing.assert_array_equal(
+            np.asarray(r2.metrics[name]), np.full(6, _m(prop64, name, 0)), err_msg=name
+        )
 
 
 def test_goal_sequence(chain, trials64):
