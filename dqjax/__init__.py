@@ -19,7 +19,7 @@ Top level: ``panda()``, ``rollout(...)``, ``evaluate(...)`` and the most used na
 
 import types as _types
 
-from dqjax import controllers, dq, dual, goals, metrics, plants, quat, rollout, trials
+from dqjax import controllers, dq, dual, goals, kinematics, metrics, plants, quat, rollout, trials
 from dqjax.controllers import CONTROLLERS, get_controller
 from dqjax.kinematics import (
     Chain,
@@ -27,7 +27,6 @@ from dqjax.kinematics import (
     damped_solve,
     forward_kinematics,
     geometric_jacobian,
-    kinematics,
     panda,
     sample_configurations,
     spatial_jacobian,
