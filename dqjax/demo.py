@@ -1,4 +1,4 @@
-"""The README's main job (``make demo``): a default sweep of every controller, its table and figures.
+"""The README's main job (``make demo``): a default sweep of every controller, table, figures.
 
 Runs ``dqjax sweep`` with 2,000 random screw goals × every registered controller (gains
 k_r = k_t = k = 2, bounds 0.5 rad/s and 0.1 m/s) for 4 s of simulated time at 970 Hz on the ideal
