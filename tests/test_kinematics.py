@@ -5,6 +5,8 @@ mj_jac, mj_jacSite) in float64, Franka's modified-DH table evaluated in numpy, f
 and numpy.linalg. The "mjx" backend is tested in tests/test_kinematics_mjx.py.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -543,3 +545,21 @@ def test_bad_model_arguments():
     model = mujoco.MjModel.from_xml_path(panda_mjcf_path())
     with pytest.raises(ValueError, match="velocity_limit"):
         chain_from_mujoco(model, velocity_limit=np.ones(6))
+
+
+def test_chain_through_jit_and_grad_wrt_chain(chain):
+    """The chain as a jit argument (traced leaves): sampler and FK work; grad reaches the leaves."""
+    key = jax.random.PRNGKey(5)
+    q = jax.jit(lambda c, k: sample_configurations(c, k, (4,), 0.1, jnp.float64))(chain, key)
+    np.testing.assert_allclose(q, sample_configurations(chain, key, (4,), 0.1, jnp.float64))
+    # d(flange x)/d(home): moving the home pose's translation moves the flange (rotated) with it
+    f = lambda c: dq.translation(forward_kinematics(c, jnp.asarray(READY)))[0]
+    g = jax.jit(jax.grad(f))(chain)
+    assert isinstance(g, Chain)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
+    h = 1e-6
+    d = np.zeros((7, 6))
+    d[0, 3] = h  # the x moment of joint 1's screw
+    shifted = lambda d: dataclasses.replace(chain, screws=chain.screws + d)
+    fd = (f(shifted(d)) - f(shifted(-d))) / (2 * h)
+    np.testing.assert_allclose(g.screws[0, 3], fd, atol=1e-7)

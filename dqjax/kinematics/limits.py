@@ -76,11 +76,15 @@ def sample_configurations(
     shape = tuple(int(s) for s in shape)
     if not np.isfinite(margin) or margin < 0:
         raise ValueError(f"margin must be a finite number >= 0, got {margin}")
-    lower = np.where(np.isfinite(chain.lower), chain.lower, -np.pi) + margin
-    upper = np.where(np.isfinite(chain.upper), chain.upper, np.pi) - margin
-    if np.any(lower >= upper):
-        bad = [chain.joint_names[i] for i in np.flatnonzero(lower >= upper)]
-        raise ValueError(f"margin={margin} leaves no room within the limits of joints {bad}")
+    if isinstance(chain.lower, np.ndarray) and isinstance(chain.upper, np.ndarray):
+        lo_np = np.where(np.isfinite(chain.lower), chain.lower, -np.pi) + margin
+        hi_np = np.where(np.isfinite(chain.upper), chain.upper, np.pi) - margin
+        if np.any(lo_np >= hi_np):
+            bad = [chain.joint_names[i] for i in np.flatnonzero(lo_np >= hi_np)]
+            raise ValueError(f"margin={margin} leaves no room within the limits of joints {bad}")
+    # (a chain whose leaves are traced, e.g. passed through jit, is not checked)
+    lower = jnp.where(jnp.isfinite(chain.lower), chain.lower, -jnp.pi) + margin
+    upper = jnp.where(jnp.isfinite(chain.upper), chain.upper, jnp.pi) - margin
     dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
     u = jax.random.uniform(key, (*shape, chain.n_joints), dtype=dtype)
     lo, hi = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
