@@ -10,10 +10,12 @@ One control step at sample ``k`` (time ``t_k = k dt``), for every trial of the b
     state     = plant.step(state, q̇_cmd, dt)         # ideal integration, lag, limits
     metrics  += sample(pose, ξ, state)               # running sums, maxima, counters
 
-No trajectory is stored unless ``record_every`` is given, in which case an outer scan over blocks
-of ``record_every`` steps records ``q``, the pose and the error-screw norm after each block (and at
-``t = 0``). Metrics are sampled at ``t_0 … t_N`` (``N = steps``; the pose after the last step is
-evaluated once after the scan), see ``docs/evaluator.md`` for their definitions.
+The scan runs ``N + 1`` iterations (``N = steps``): iteration ``k`` samples the pose at ``q_k``,
+and the last one (``k = N``) only samples, so the metrics see ``t_0 … t_N`` and the compiled
+program holds a single copy of the step. No trajectory is stored unless ``record_every = r`` is
+given: then ``q``, the pose and the error-screw norm are written every ``r`` iterations into a
+buffer in the carry (``N/r + 1`` samples, ``t = 0`` and ``t = N dt`` included). See
+``docs/evaluator.md`` for the metric definitions.
 
 Divergence: a trial whose state, command or errors become non-finite, or whose joint angles exceed
 ``1e3`` rad or commanded joint speeds ``1e6`` rad/s, is flagged ``diverged`` and its whole carry is
@@ -164,11 +166,16 @@ def _info_get(info: Any, name: str, like: Array) -> Array:
 
 
 def _geometric_jacobian(J_s: Array, p: Array) -> Array:
-    """``J_g`` from ``J_s``: rows ω unchanged, ``ṗ = v_O + ω × p = v_O − p × ω`` (math.md §6)."""
-    omega_cols = jnp.swapaxes(J_s[..., :3, :], -1, -2)  # (B, n, 3)
-    v_cols = jnp.swapaxes(J_s[..., 3:, :], -1, -2)
-    v_g = v_cols - cross(p[..., None, :], omega_cols)
-    return jnp.concatenate([J_s[..., :3, :], jnp.swapaxes(v_g, -1, -2)], axis=-2)
+    """``J_g = [[I, 0], [−[p]×, I]] J_s``: rows ω unchanged, ``ṗ = v_O + ω × p`` (math.md §6).
+
+    Written on the rows ``(..., n)`` of ``J_s`` (no transposes of the ``(..., 6, n)`` array).
+    """
+    wx, wy, wz = J_s[..., 0, :], J_s[..., 1, :], J_s[..., 2, :]
+    px, py, pz = p[..., 0:1], p[..., 1:2], p[..., 2:3]
+    vx = J_s[..., 3, :] + (wy * pz - wz * py)
+    vy = J_s[..., 4, :] + (wz * px - wx * pz)
+    vz = J_s[..., 5, :] + (wx * py - wy * px)
+    return jnp.stack([wx, wy, wz, vx, vy, vz], axis=-2)
 
 
 def _sample(acc: _Acc, pose: Array, goal_final: Array, refs, t_k: Array, tol) -> tuple[_Acc, Any]:
