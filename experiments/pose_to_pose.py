@@ -2,10 +2,10 @@
 
 One random screw goal (seeded) is reached by the unbounded coupled law (proportional, eq. 31) and
 the decoupled law at gain 0.1 (UB), and by the bounded coupled law (33/34) at gain 5 with bounds
-0.1 rad/s and 0.1 m/s (B), as in the paper. Then a gain study: the deviation of the
-proportional law from its screw path and of the decoupled law from its straight line, against
-the gain, over a batch of random screw goals, on the ideal plant and on a first-order
-joint-velocity lag (τ = 20 ms); see :func:`gain_study`.
+0.1 rad/s and 0.1 m/s (B), as in the paper, and by its ratio-preserving variant (B ratio). Then
+a gain study: the deviation of the proportional law from its screw path and of the decoupled
+law from its straight line, against the gain, over a batch of random screw goals, on the ideal
+plant and on a first-order joint-velocity lag (τ = 20 ms); see :func:`gain_study`.
 
 Written to ``--out``: ``errors.png`` (Fig. 5), ``paths.png`` (Fig. 6), ``deviation.png``
 (Fig. 7), ``deviation_vs_gain.png``, ``metrics.csv`` (the three runs), ``gain_study.csv`` (one
@@ -35,8 +35,13 @@ RUNS = {
         "bounded",
         {"k_r": 5.0, "k_t": 5.0, "theta_mu": 0.1, "d_mu": 0.1},
     ),
+    # the ratio-preserving variant: "the bound is applied after computing the control input"
+    "coupled B ratio (k = 5, bound 0.1)": (
+        "bounded_ratio",
+        {"k_r": 5.0, "k_t": 5.0, "theta_mu": 0.1, "d_mu": 0.1},
+    ),
 }
-COLORS = dict(zip(RUNS, ["tab:blue", "tab:red", "tab:green"], strict=True))
+COLORS = dict(zip(RUNS, ["tab:blue", "tab:red", "tab:green", "tab:olive"], strict=True))
 TAU = 0.02  # s, the lag plant's time constant
 SCREW_RANGES = {"angle_range": (0.5, 1.5), "translation_range": (0.02, 0.1), "axis_offset": 0.1}
 

@@ -68,7 +68,7 @@ def test_pose_to_pose(tmp_path):
     assert set(study["plant"]) == {"ideal", "lag"}
     assert set(study["controller"]) == {"proportional"}  # --quick: the proportional law only
     assert np.isfinite(study[["max_dev_median_m", "rms_dev_median_m"]]).all().all()
-    assert len(pd.read_csv(out / "metrics.csv")) == 3
+    assert len(pd.read_csv(out / "metrics.csv")) == 4
 
 
 def test_curved_motion(tmp_path):
