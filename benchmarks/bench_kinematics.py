@@ -132,6 +132,7 @@ def main(argv=None):
         )
 
     accuracy = {}
+    accuracy_mjx = {}
     hlo = {}
     for batch in args.batch:
         q = sample_configurations(chain, jax.random.PRNGKey(0), (batch,), margin=0.0, dtype=dtype)
@@ -180,6 +181,10 @@ def main(argv=None):
                 time_fn(lambda q: _mjx(chain, q), q, repeats=args.mjx_repeats),
             )
             add("mjx", "all", batch, time_fn(mjx_all, q, xi, repeats=args.mjx_repeats))
+            n_acc = min(batch, 65536)
+            p_ref = numpy_fk_position(chain, np.asarray(q[:n_acc], np.float64))
+            p_mjx = np.asarray(dq.translation(_mjx(chain, q)[0][:n_acc]), np.float64)
+            accuracy_mjx[str(batch)] = float(np.max(np.abs(p_mjx - p_ref)))
         if "mujoco-c" in backends and batch == args.batch[0]:
             n_c = min(args.c_arms, batch)
             qc = np.asarray(q[:n_c], np.float64)
@@ -226,6 +231,11 @@ def main(argv=None):
             ", ".join(f"batch {b}: {e:.2e} m" for b, e in accuracy.items()),
         )
         print("sin/cos instructions in the compiled kinematics HLO:", hlo)
+    if accuracy_mjx:
+        print(
+            f"mjx FK max |p - p_ref| ({args.dtype}):",
+            ", ".join(f"batch {b}: {e:.2e} m" for b, e in accuracy_mjx.items()),
+        )
     name = f"kinematics_{jax.default_backend()}"
     path = write_result(
         name,
@@ -235,6 +245,7 @@ def main(argv=None):
             backends=backends,
             rows=rows,
             fk_max_position_error_m=accuracy,
+            mjx_fk_max_position_error_m=accuracy_mjx,
             hlo_sin_cos=hlo,
             target_us_per_arm_fk_js_cpu_4096_f32=0.1,
             notes=args.notes,
