@@ -9,7 +9,7 @@ check), two controllers, two gains, 0.2 s.
 
 Written to ``--out``: everything ``dqjax sweep`` writes (``results.parquet``, ``summary.csv``,
 ``config.json``, ``chunks/``, ``figures/*.png``) plus ``summary_table.txt`` (the printed table)
-and ``deviation_vs_gain.png`` (median RMS deviation from each law's own reference path — the
+and ``deviation_vs_gain.png`` (median maximum deviation from each law's own reference path — the
 straight line for the decoupled law, the screw path for the others — with 95 % intervals).
 """
 
@@ -69,16 +69,18 @@ def main(argv=None) -> dict:
     print(text)
 
     table = res.table
+    # the maximum deviation does not depend on how long a trial runs after it has converged
+    # (the RMS over a fixed horizon shrinks with the gain only because convergence is faster)
     own = np.where(
-        table["controller"] == "decoupled", table["rms_dev_line"], table["rms_dev_screw"]
+        table["controller"] == "decoupled", table["max_dev_line"], table["max_dev_screw"]
     )
-    table = table.assign(rms_dev_own=own)
+    table = table.assign(max_dev_own=own)
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for i, (ctrl, sub) in enumerate(table.groupby("controller", sort=False)):
         ks, meds, los, his = [], [], [], []
         for k, g in sub.groupby("k_all"):
             ok = ~g["diverged"].to_numpy(bool)
-            med, lo, hi = sweep.median_ci(g["rms_dev_own"].to_numpy(float)[ok])
+            med, lo, hi = sweep.median_ci(g["max_dev_own"].to_numpy(float)[ok])
             ks.append(k)
             meds.append(med * 1e3)
             los.append(lo * 1e3)
@@ -96,7 +98,7 @@ def main(argv=None) -> dict:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("gain k_all = k_r = k_t = k [1/s]")
-    ax.set_ylabel("median RMS deviation from own reference [mm]")
+    ax.set_ylabel("median max deviation from own reference [mm]")
     plant = f"lag plant τ = {cfg.tau * 1e3:.0f} ms" if cfg.plant == "lag" else "ideal plant"
     ax.set_title(f"{cfg.trials} random screw goals, {plant} (95 % CI of the median)", fontsize=9)
     ax.grid(alpha=0.3, which="both")
