@@ -5,7 +5,8 @@ Operations on ``--n`` random unit dual quaternions ``(n, 8)``:
 - ``multiply``: ``a ∘ b``;
 - ``log``: ``2 ln q̂ = (θℓ, dℓ + θm)``;
 - ``screw_parameters``: ``(θ, d, ℓ, m)``;
-- ``error+screw+log``: the controller's hot path, ``e = a ∘ b*`` then screw parameters and log.
+- ``error+screw+log``: the controller's hot path, ``e = a ∘ b*`` then screw parameters and log;
+- ``sclerp(τ=0.3)``: ``(b ∘ a*)^τ ∘ a`` (log, exp and two products).
 
 The numpy side implements the same formulas (shortest-path flip, Taylor branch near θ = 0,
 pure-translation branch) vectorised over the batch, so the ratio measures jit/XLA against numpy's
@@ -123,6 +124,36 @@ def np_screw_parameters(q):
     )
 
 
+def np_exp(xi):
+    om, v = xi[..., :3], xi[..., 3:]
+    th2 = np.sum(om * om, -1)
+    small = th2 < np.finfo(xi.dtype).eps ** (1 / 3)
+    t2 = np.where(small, 1, th2)
+    th = np.sqrt(t2)
+    c_l, s_l = np.cos(0.5 * th), np.sin(0.5 * th)
+    a_l = s_l / th
+    b_l = (0.5 * c_l - a_l) / t2
+    s2 = np.where(small, th2, 0)
+    c = np.where(small, 1 - s2 / 8 + s2 * s2 / 384, c_l)
+    a = np.where(small, 0.5 - s2 / 48 + s2 * s2 / 3840, a_l)
+    b = np.where(small, -1 / 24 + s2 / 960 - s2 * s2 / 107520, b_l)
+    wv = np.sum(om * v, -1)
+    return np.concatenate(
+        [
+            c[..., None],
+            a[..., None] * om,
+            (-0.5 * a * wv)[..., None],
+            a[..., None] * v + (b * wv)[..., None] * om,
+        ],
+        axis=-1,
+    )
+
+
+def np_sclerp(q0, q1, tau):
+    rel = np_multiply(q1, np_conjugate(q0))
+    return np_multiply(np_exp(tau * np_log(rel)), q0)
+
+
 def np_pipeline(a, b):
     e = _np_shortest(np_multiply(a, np_conjugate(b)))
     return np_screw_parameters(e), np_log(e)
@@ -148,6 +179,7 @@ OPS = {
     "log": (lambda a, b: dq.log(a), lambda a, b: np_log(a)),
     "screw_parameters": (lambda a, b: dq.screw_parameters(a), lambda a, b: np_screw_parameters(a)),
     "error+screw+log": (jax_pipeline, np_pipeline),
+    "sclerp(τ=0.3)": (lambda a, b: dq.sclerp(a, b, 0.3), lambda a, b: np_sclerp(a, b, 0.3)),
 }
 
 

@@ -109,6 +109,19 @@ def _mul(p: Array, q: Array) -> Array:
     return stack(_mul_c(unstack(p), unstack(q)))
 
 
+def _materialize(x: Array) -> Array:
+    """``x`` computed once, as an array, before the many uses of its components.
+
+    The heavy functions (``log``, ``exp``, ``screw_parameters``) start with it. Without it, XLA
+    fuses a cheap producer (e.g. the product in ``error``) into every consumer fusion of every
+    component,
+    and the duplication compounds: ``error`` then ``screw_parameters`` and ``log`` jitted together
+    ran 5-20× slower on CPU than with this barrier. It changes no value or derivative, and costs
+    nothing when the input is already an array in memory (a jit argument).
+    """
+    return jax.lax.optimization_barrier(x)
+
+
 def multiply(p: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
     """Dual-quaternion product ``p̂ ∘ q̂ = p_r q_r + ε(p_r q_s + p_s q_r)`` (eqs. 2, 5).
 
@@ -302,7 +315,7 @@ def integrate(
     q = check_last_dim(q, 8, "q")
     xi = check_last_dim(xi, 6, "xi")
     dt = jnp.asarray(dt, dtype=xi.dtype)
-    return stack(_mul_c(_exp_c(tuple(dt * x for x in unstack(xi))), unstack(q)))
+    return _mul(_exp(dt[..., None] * xi), q)
 
 
 def _log_c(q: tuple) -> tuple:
@@ -320,7 +333,7 @@ def _log_c(q: tuple) -> tuple:
 
 
 def _log(q: Array) -> Array:
-    return stack(_log_c(unstack(q)))
+    return stack(_log_c(unstack(_materialize(q))))
 
 
 def log(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 6"]:
@@ -350,7 +363,7 @@ def _exp_c(xi: tuple) -> tuple:
 
 
 def _exp(xi: Array) -> Array:
-    return stack(_exp_c(unstack(xi)))
+    return stack(_exp_c(unstack(_materialize(xi))))
 
 
 def exp(xi: Float[ArrayLike, "*b 6"]) -> Float[Array, "*b 8"]:
@@ -390,7 +403,7 @@ def screw_parameters(q: Float[ArrayLike, "*b 8"]) -> ScrewParameters:
     The moment grows like ``1/θ`` as a rotation vanishes about an offset axis (the axis moves to
     infinity); quantities that stay smooth there, such as ``θ m``, are better taken from ``log``.
     """
-    qc = _shortest_c(unstack(check_last_dim(q, 8, "q")))
+    qc = _shortest_c(unstack(_materialize(check_last_dim(q, 8, "q"))))
     w, rv = qc[0], qc[1:4]
     t = _translation_c(qc)
     n2 = dot_c(rv, rv)
@@ -450,9 +463,12 @@ def from_screw_parameters(
 
 def power(q: Float[ArrayLike, "*b 8"], tau: Float[ArrayLike, "*b"]) -> Float[Array, "*b 8"]:
     """``q̂^τ = exp(τ ln q̂)``: the screw motion scaled to a fraction τ (shortest path)."""
-    q = check_last_dim(q, 8, "q")
+    return _power(check_last_dim(q, 8, "q"), tau)
+
+
+def _power(q: Array, tau) -> Array:
     tau = jnp.asarray(tau, dtype=q.dtype)
-    return stack(_exp_c(tuple(tau * x for x in _log_c(unstack(q)))))
+    return _exp(tau[..., None] * _log(q))
 
 
 def sclerp(
@@ -462,10 +478,7 @@ def sclerp(
     a constant spatial twist (a single screw motion) in between."""
     q0 = check_last_dim(q0, 8, "q0")
     q1 = check_last_dim(q1, 8, "q1")
-    tau = jnp.asarray(tau, dtype=jnp.result_type(q0, q1))
-    c0 = unstack(q0)
-    rel = _mul_c(unstack(q1), _conj_c(c0))
-    return stack(_mul_c(_exp_c(tuple(tau * x for x in _log_c(rel))), c0))
+    return _mul(_power(_mul(q1, _conj(q0)), tau), q0)
 
 
 def error(q_desired: Float[ArrayLike, "*b 8"], q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
