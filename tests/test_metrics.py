@@ -51,7 +51,7 @@ def np_screw_ref_positions(T0, T_goal, rot, pos, theta0, dist0, thr):
         tau = 1.0 - pos / dist0
     else:
         tau = np.zeros_like(rot)
-    return np.stack([(scipy.linalg.expm(t * X0) @ T0)[:3, 3] for t in tau])
+    return (scipy.linalg.expm(np.asarray(tau)[:, None, None] * X0) @ T0)[:, :3, 3]
 
 
 def np_path_metrics(q, pose, goal, t, tol=(1e-3, 1e-3), thr=None):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -182,7 +183,7 @@ def test_accumulators_match_recorded_trajectory(prop64, decoupled64, trials64):
         # recorded error norm is the 6-D error screw of the recorded poses
         from dqjax import metrics
 
-        err = metrics.pose_errors(r.pose[:5], goal[:5, None, :])
+        err = jax.jit(metrics.pose_errors)(r.pose[:5], goal[:5, None, :])
         np.testing.assert_allclose(np.asarray(r.error_norm[:5]), np.asarray(err.screw), atol=1e-12)
 
 
