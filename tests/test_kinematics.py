@@ -563,3 +563,17 @@ def test_chain_through_jit_and_grad_wrt_chain(chain):
     shifted = lambda d: dataclasses.replace(chain, screws=chain.screws + d)
     fd = (f(shifted(d)) - f(shifted(-d))) / (2 * h)
     np.testing.assert_allclose(g.screws[0, 3], fd, atol=1e-7)
+
+
+def test_mjx_model_cache_built_inside_jit_holds_no_tracers():
+    """The cached mjx.Model, first built while tracing, must be concrete: a traced value in the
+    cache leaked into the next compilation (a second batch shape) as an escaped tracer."""
+    from dqjax.kinematics import mjx_backend
+
+    chain = panda()
+    mjx_backend._MODELS.clear()
+    jax.jit(lambda x: x + mjx_backend._device_model(chain, jnp.float32)[0].body_pos.sum())(1.0)
+    mx, d0 = mjx_backend._device_model(chain, jnp.float32)
+    leaves = jax.tree_util.tree_leaves((mx, d0))
+    assert leaves and not any(isinstance(x, jax.core.Tracer) for x in leaves)
+    assert mx.body_pos.dtype == jnp.float32

@@ -37,19 +37,25 @@ def _device_model(chain, dtype):
     """``mjx.Model`` of the chain's ``MjModel`` with floating arrays in ``dtype`` (cached)."""
     key = (id(chain.mj_model), jnp.dtype(dtype).name)
     if key not in _MODELS:
-        mjx = _mjx()
-        mx = mjx.put_model(chain.mj_model, impl="jax")
-
-        def cast(x):
-            if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
-                return jnp.asarray(x, dtype)
-            return x
-
-        mx = jax.tree_util.tree_map(cast, mx)
-        d0 = mjx.make_data(mx, impl="jax")
-        d0 = jax.tree_util.tree_map(cast, d0)
-        _MODELS[key] = (chain.mj_model, mx, d0)  # keep the MjModel alive: the key is its id
+        # Build eagerly even when first called inside a trace (jit): a cached traced value would
+        # leak into the next compilation (another batch shape) as an escaped tracer.
+        with jax.ensure_compile_time_eval():
+            _MODELS[key] = _build(chain, dtype)
     return _MODELS[key][1], _MODELS[key][2]
+
+
+def _build(chain, dtype):
+    mjx = _mjx()
+    mx = mjx.put_model(chain.mj_model, impl="jax")
+
+    def cast(x):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype)
+        return x
+
+    mx = jax.tree_util.tree_map(cast, mx)
+    d0 = jax.tree_util.tree_map(cast, mjx.make_data(mx, impl="jax"))
+    return (chain.mj_model, mx, d0)  # keep the MjModel alive: the key is its id
 
 
 def kinematics(chain, q: Array) -> tuple[Array, Array, Array]:
