@@ -52,7 +52,8 @@ def main(argv=None) -> None:
         params = tuning.to_params({"k_r": 2.0, "k_t": 2.0})
         params = {k: v.astype(dtype) for k, v in params.items()}
         for chunk in chunks:
-            q0_, goal_, fixed, static = tuning._resolve(
+            (_, fixed, _, q0_, goal_), static = tuning._resolve(
+                params,
                 chain,
                 "proportional",
                 q0,
@@ -63,7 +64,6 @@ def main(argv=None) -> None:
                 args.steps,
                 chunk,
                 1.0 / 970.0,
-                tuple(params),
             )
 
             def vg(p, q0=q0_, goal=goal_, fixed=fixed, static=static):

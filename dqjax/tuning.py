@@ -296,8 +296,9 @@ def _plant(name, chain, options):
 
 
 def _resolve(
-    chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt, tuned=()
+    params, chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt
 ):
+    """Check and normalise the arguments: ``((params, fixed, chain, q0, goal), static)``."""
     controller = get_controller(controller)
     q0, goal = _check_batch(q0, goal, chain)
     if steps < 1:
@@ -307,13 +308,16 @@ def _resolve(
     fixed = {**controller.default_gains, **dict(fixed_gains or {})}
     # Gains that are tuned are dropped from the fixed ones, so that the compiled function depends
     # only on which gains are tuned (a second call with other values does not recompile).
-    fixed = {k: jnp.asarray(v, q0.dtype) for k, v in fixed.items() if k not in tuned}
+    fixed = {k: jnp.asarray(v, q0.dtype) for k, v in fixed.items() if k not in params}
+    # Cast to the trials' dtype (strongly typed), so that Python floats and arrays of the same
+    # values hit the same compiled function.
+    params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
     plant_obj = _plant(plant, chain, plant_options)
     chunk = int(chunk or _default_chunk(steps))
     static = dict(
         controller=controller, plant=plant_obj, dt=float(dt), steps=int(steps), chunk=chunk
     )
-    return q0, goal, fixed, static
+    return (params, fixed, chain, q0, goal), static
 
 
 def objective(
@@ -351,25 +355,10 @@ def objective(
     Returns:
         The scalar objective ``Σ_term weight · mean_trials(term)`` (and the terms).
     """
-    q0, goal, fixed, static = _resolve(
-        chain,
-        controller,
-        q0,
-        goal,
-        fixed_gains,
-        plant,
-        plant_options,
-        steps,
-        chunk,
-        dt,
-        tuple(params),
+    args, static = _resolve(
+        params, chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt
     )
-    # Cast to the trials' dtype (strongly typed), so that Python floats and arrays of the same
-    # values hit the same compiled function.
-    params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
-    total, means = _objective_jit(
-        params, fixed, chain, q0, goal, weights=weights, backend=backend, **static
-    )
+    total, means = _objective_jit(*args, weights=weights, backend=backend, **static)
     return (total, means) if return_terms else total
 
 
@@ -394,23 +383,10 @@ def value_and_grad(
     Uses one compiled function per configuration (cached), the one :func:`tune` calls; equal to
     ``jax.value_and_grad(objective)`` (which compiles a separate, differentiated copy).
     """
-    q0, goal, fixed, static = _resolve(
-        chain,
-        controller,
-        q0,
-        goal,
-        fixed_gains,
-        plant,
-        plant_options,
-        steps,
-        chunk,
-        dt,
-        tuple(params),
+    args, static = _resolve(
+        params, chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt
     )
-    params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
-    (total, _), grads = _value_and_grad_jit(
-        params, fixed, chain, q0, goal, weights=weights, backend=backend, **static
-    )
+    (total, _), grads = _value_and_grad_jit(*args, weights=weights, backend=backend, **static)
     return total, grads
 
 
