@@ -192,10 +192,11 @@ def _errors(pose, goal):
 
 def _dls(J, xi, damping):
     """``Jᵀ (J Jᵀ + z I)⁻¹ ξ`` with one LAPACK-style batched solve (a small graph: the IK is not
-    the hot loop, and compiles several times faster than an unrolled solver)."""
-    A = jnp.einsum("...ik,...jk->...ij", J, J) + damping * jnp.eye(6, dtype=J.dtype)
+    the hot loop). Full-precision products: float32 einsums would run in TF32 on a GPU."""
+    hi = jax.lax.Precision.HIGHEST
+    A = jnp.einsum("...ik,...jk->...ij", J, J, precision=hi) + damping * jnp.eye(6, dtype=J.dtype)
     x = jnp.linalg.solve(A, xi[..., None])
-    return jnp.einsum("...ji,...j->...i", J, x[..., 0])
+    return jnp.einsum("...ji,...j->...i", J, x[..., 0], precision=hi)
 
 
 def _ik_loop(chain, q_init, goal, iterations, damping, max_step):
