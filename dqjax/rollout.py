@@ -165,19 +165,6 @@ def _info_get(info: Any, name: str, like: Array) -> Array:
     return jnp.asarray(value).astype(jnp.int32)
 
 
-def _geometric_jacobian(J_s: Array, p: Array) -> Array:
-    """``J_g = [[I, 0], [−[p]×, I]] J_s``: rows ω unchanged, ``ṗ = v_O + ω × p`` (math.md §6).
-
-    Written on the rows ``(..., n)`` of ``J_s`` (no transposes of the ``(..., 6, n)`` array).
-    """
-    wx, wy, wz = J_s[..., 0, :], J_s[..., 1, :], J_s[..., 2, :]
-    px, py, pz = p[..., 0:1], p[..., 1:2], p[..., 2:3]
-    vx = J_s[..., 3, :] + (wy * pz - wz * py)
-    vy = J_s[..., 4, :] + (wz * px - wx * pz)
-    vz = J_s[..., 5, :] + (wx * py - wy * px)
-    return jnp.stack([wx, wy, wz, vx, vy, vz], axis=-2)
-
-
 def _sample(acc: _Acc, pose: Array, goal_final: Array, refs, t_k: Array, tol) -> tuple[_Acc, Any]:
     """Add the path/convergence sample of ``pose`` at time ``t_k`` to the accumulators."""
     screw_ref, line_ref = refs
@@ -257,7 +244,7 @@ def _core(chain, gains, q0, goal, scalars, plant_params, static: _Static):
     """
     global _TRACES
     _TRACES += 1
-    from dqjax.kinematics import damped_solve, kinematics
+    from dqjax.kinematics import damped_solve, kinematics, spatial_to_geometric
 
     dt, tol_pos, tol_rot, damping, goal_tol = scalars
     tol = (tol_pos, tol_rot)
@@ -333,7 +320,7 @@ def _core(chain, gains, q0, goal, scalars, plant_params, static: _Static):
         p = dq.translation(pose)
         omega = xi[..., :3]
         if geometric:
-            J = _geometric_jacobian(J_s, p)
+            J = spatial_to_geometric(J_s, p)
             v_flange = xi[..., 3:]
             v_origin = v_flange - cross(omega, p)
         else:

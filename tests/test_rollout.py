@@ -415,14 +415,13 @@ def test_goal_sequence(chain, trials64):
 
 
 def test_geometric_jacobian_vs_kinematics(dtype):
-    """The rollout's row-wise J_g equals kinematics.spatial_to_geometric; ṗ = v + ω × p."""
+    """The J_g the rollout uses (kinematics.spatial_to_geometric) gives ṗ = v + ω × p (numpy)."""
     from dqjax.kinematics import spatial_to_geometric
 
     rng = np.random.default_rng(0)
     J_s = jnp.asarray(rng.normal(size=(3, 6, 7)), dtype)
     p = jnp.asarray(rng.normal(size=(3, 3)), dtype)
-    J_g = rollout_mod._geometric_jacobian(J_s, p)
-    np.testing.assert_allclose(np.asarray(J_g), np.asarray(spatial_to_geometric(J_s, p)), atol=1e-5)
+    J_g = spatial_to_geometric(J_s, p)
     qd = rng.normal(size=(3, 7))
     xi = np.einsum("bij,bj->bi", np.asarray(J_s, float), qd)
     expected = xi[:, 3:] + np.cross(xi[:, :3], np.asarray(p, float))

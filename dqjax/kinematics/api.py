@@ -68,10 +68,14 @@ def spatial_to_geometric(
 ) -> Float[Array, "*b 6 n"]:
     """``J_g = [[I, 0], [−[p]×, I]] J_s``: rows ``(ω, ṗ)`` with ``ṗ = v_O + ω × p`` (math.md §6)."""
     J_s, p = jnp.asarray(J_s), jnp.asarray(p)
-    w, v = J_s[..., :3, :], J_s[..., 3:, :]
-    pv = p[..., None, :]  # (..., 1, 3): broadcast over the columns
-    wT = jnp.swapaxes(w, -1, -2)  # (..., n, 3)
-    return jnp.concatenate([w, v + jnp.swapaxes(cross(wT, pv), -1, -2)], axis=-2)
+    # Written on the rows (..., n) of J_s, without transposing the (..., 6, n) array: this runs in
+    # the rollout's hot loop for the decoupled law.
+    wx, wy, wz = J_s[..., 0, :], J_s[..., 1, :], J_s[..., 2, :]
+    px, py, pz = p[..., 0:1], p[..., 1:2], p[..., 2:3]
+    vx = J_s[..., 3, :] + (wy * pz - wz * py)
+    vy = J_s[..., 4, :] + (wz * px - wx * pz)
+    vz = J_s[..., 5, :] + (wx * py - wy * px)
+    return jnp.stack([wx, wy, wz, vx, vy, vz], axis=-2)
 
 
 def geometric_to_spatial(
