@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import json
 import os
 import platform
@@ -47,11 +48,23 @@ def _trials(chain, batch, dtype, seed=0):
     return q0, forward_kinematics(chain, q1)
 
 
-def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
+def _loop_kwargs(loop: str) -> dict:
+    """The rollout's keyword arguments of a loop: ``default`` (the library's defaults: the panda
+    plant and the flange-frame variable-damping solve) or ``paper`` (the ideal plant and the
+    paper's constant-damping spatial solve: the loop of the code before both existed, for
+    like-for-like comparisons with older checkouts)."""
+    if loop == "default":
+        return {}
+    from dqjax.kinematics.solve import PAPER_SOLVE
+
+    return {"plant": "ideal", "solve": PAPER_SOLVE}
+
+
+def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop="default"):
     R = importlib.import_module("dqjax.loop")
 
     q0, goal = _trials(chain, batch, dtype)
-    kw = dict(steps=steps, backend=backend, unroll=unroll)
+    kw = dict(steps=steps, backend=backend, unroll=unroll, **_loop_kwargs(loop))
     t0 = time.perf_counter()
     out = R.rollout(chain, controller, {"k_r": 1.0, "k_t": 1.0}, q0, goal, **kw)
     jax.block_until_ready(out.metrics)
@@ -71,6 +84,7 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
         "steps": steps,
         "dtype": str(jnp.dtype(dtype)),
         "unroll": unroll,
+        "loop": loop,
         "run_s": run,
         "compile_s": max(first - run, 0.0),
         "trial_steps_per_s": batch * (steps + 1) / run,
@@ -83,7 +97,7 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats):
 _SHARD: dict = {}
 
 
-def _proc_prepare(controller, batch, steps, dtype, worker, n_workers):
+def _proc_prepare(controller, batch, steps, dtype, worker, n_workers, loop):
     """Draw the whole batch, keep this worker's share, compile; returns the first call's time."""
     R = importlib.import_module("dqjax.loop")
     from dqjax.kinematics import panda
@@ -91,11 +105,12 @@ def _proc_prepare(controller, batch, steps, dtype, worker, n_workers):
     chain = panda()
     q0, goal = _trials(chain, batch, jnp.dtype(dtype))
     share = slice(worker * batch // n_workers, (worker + 1) * batch // n_workers)
-    _SHARD.update(chain=chain, q0=q0[share], goal=goal[share])
+    _SHARD.update(chain=chain, q0=q0[share], goal=goal[share], kw=_loop_kwargs(loop))
     t0 = time.perf_counter()
     out = R.rollout(
-        chain, controller, {"k_r": 1.0, "k_t": 1.0}, _SHARD["q0"], _SHARD["goal"], steps=steps
-    )
+        chain, controller, {"k_r": 1.0, "k_t": 1.0}, _SHARD["q0"], _SHARD["goal"], steps=steps,
+        **_SHARD["kw"],
+    )  # fmt: skip
     jax.block_until_ready(out.metrics)
     return time.perf_counter() - t0
 
@@ -111,18 +126,19 @@ def _proc_timed(controller, steps, repeats, t_start):
         gains = {"k_r": 1.0 + 0.1 * (i + 1), "k_t": 1.0}
         t0 = time.perf_counter()
         out = R.rollout(
-            _SHARD["chain"], controller, gains, _SHARD["q0"], _SHARD["goal"], steps=steps
-        )
+            _SHARD["chain"], controller, gains, _SHARD["q0"], _SHARD["goal"], steps=steps,
+            **_SHARD["kw"],
+        )  # fmt: skip
         jax.block_until_ready(out.metrics)
         times.append(time.perf_counter() - t0)
     return time.time(), float(np.median(times)), int(_SHARD["q0"].shape[0])
 
 
-def bench_processes(pool, controller, batch, steps, dtype, repeats):
+def bench_processes(pool, controller, batch, steps, dtype, repeats, loop="default"):
     """The rollout of ``batch`` trials split over the pinned worker processes of ``pool``."""
     n = pool.n
     first = pool.run_each(
-        _proc_prepare, [(controller, batch, steps, str(dtype), w, n) for w in range(n)]
+        _proc_prepare, [(controller, batch, steps, str(dtype), w, n, loop) for w in range(n)]
     )
     t_start = time.time() + 0.2
     done = pool.run_each(_proc_timed, [(controller, steps, repeats, t_start)] * n)
@@ -134,6 +150,7 @@ def bench_processes(pool, controller, batch, steps, dtype, repeats):
         "steps": steps,
         "dtype": str(jnp.dtype(dtype)),
         "unroll": 1,
+        "loop": loop,
         "processes": n,
         "cores": pool.cores,
         "run_s": wall / repeats,
@@ -179,6 +196,14 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-compile-time", action="store_true")
     p.add_argument(
+        "--loops",
+        nargs="+",
+        default=["default"],
+        choices=["default", "paper"],
+        help="default: panda plant + variable-damping flange solve (the library's defaults); "
+        "paper: ideal plant + the paper's constant-damping spatial solve (the older code's loop)",
+    )
+    p.add_argument(
         "--processes",
         type=int,
         default=None,
@@ -207,12 +232,15 @@ def main(argv=None):
     for backend in args.backends:
         batch = args.batch if backend == "dq" else args.mjx_batch
         steps = args.steps if backend == "dq" else args.mjx_steps
-        for controller in args.controllers:
+        for loop, controller in itertools.product(args.loops, args.controllers):
             for unroll in args.unroll if backend == "dq" else [1]:
-                r = bench(chain, controller, backend, batch, steps, dtype, unroll, args.repeats)
+                r = bench(
+                    chain, controller, backend, batch, steps, dtype, unroll, args.repeats, loop
+                )
                 rows.append(r)
                 print(
-                    f"{backend:4s} {controller:13s} B={batch:8d} steps={steps:5d} unroll={unroll} "
+                    f"{backend:4s} {loop:7s} {controller:13s} B={batch:8d} steps={steps:5d} "
+                    f"unroll={unroll} "
                     f"{r['trial_steps_per_s']:10.3e} trial-steps/s  run {r['run_s']:.3f}s  "
                     f"first call {r['run_s'] + r['compile_s']:.2f}s",
                     flush=True,
@@ -222,11 +250,13 @@ def main(argv=None):
     n_proc = len(available_cores()) if args.processes is None else args.processes
     if "dq" in args.backends and jax.default_backend() == "cpu" and n_proc > 0:
         with CoreWorkers(n_proc, x64=args.dtype == "float64") as pool:
-            for controller in args.controllers:
-                r = bench_processes(pool, controller, args.batch, args.steps, dtype, args.repeats)
+            for loop, controller in itertools.product(args.loops, args.controllers):
+                r = bench_processes(
+                    pool, controller, args.batch, args.steps, dtype, args.repeats, loop
+                )
                 rows.append(r)
                 print(
-                    f"dq   {controller:13s} B={args.batch:8d} steps={args.steps:5d} "
+                    f"dq   {loop:7s} {controller:13s} B={args.batch:8d} steps={args.steps:5d} "
                     f"{n_proc} pinned processes (cores {r['cores']}) "
                     f"{r['trial_steps_per_s']:10.3e} trial-steps/s "
                     f"(wall: {r['trial_steps_per_s_wall']:.3e})",
@@ -262,7 +292,9 @@ def main(argv=None):
     out = Path(args.out or Path(__file__).parent / "results" / f"rollout_{device}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
-    print(f"\n{'backend':8s} {'controller':14s} {'batch':>9s} {'trial-steps/s':>14s}  how")
+    print(
+        f"\n{'backend':8s} {'loop':8s} {'controller':14s} {'batch':>9s} {'trial-steps/s':>14s}  how"
+    )
     for r in rows:
         rate = r["trial_steps_per_s"]
         how = (
@@ -270,7 +302,10 @@ def main(argv=None):
             if "processes" in r
             else f"one process, {len(jax.devices())} device(s)"
         )
-        print(f"{r['backend']:8s} {r['controller']:14s} {r['batch']:9d} {rate:14.3e}  {how}")
+        print(
+            f"{r['backend']:8s} {r['loop']:8s} {r['controller']:14s} {r['batch']:9d} {rate:14.3e}"
+            f"  {how}"
+        )
     print(f"wrote {out}")
 
 
