@@ -665,3 +665,31 @@ def test_robust_solve_is_finite_and_bounded_at_singularities(where):
         assert np.all(np.linalg.norm(q_dot, axis=-1) <= bound * np.linalg.norm(xi, axis=-1))
         grads = jax.grad(lambda J_, x_: jnp.sum(robust_solve(J_, x_) ** 2), argnums=(0, 1))(J, x)
         assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def test_robust_solve_derivative_matches_finite_differences_where_damped():
+    """Where the variable damping acts (σ_min < ε), λ² moves with J: the hand-written tangent of
+    the σ_min estimate (``solve._sigma2_of_gram``) must be that of the computed function."""
+    from dqjax.defaults import EPSILON
+    from dqjax.kinematics.solve import robust_solve, sigma_min_estimate
+
+    q = np.asarray(sample_configurations(panda(), jax.random.PRNGKey(3), (1500,), 0.0, "float64"))
+    _, J_g = _jacobians_at(q)
+    sig = np.linalg.svd(np.asarray(J_g), compute_uv=False)[:, -1]
+    J = jnp.asarray(np.asarray(J_g)[sig < EPSILON])
+    assert len(J) >= 40
+    rng = np.random.default_rng(0)
+    xi, c = jnp.asarray(rng.normal(size=(len(J), 6))), jnp.asarray(rng.normal(size=(len(J), 7)))
+    dJ = jnp.asarray(rng.normal(size=J.shape)) * 1e-2
+    for f in (
+        lambda t: jnp.sum(robust_solve(J + t * dJ, xi) * c, axis=-1),
+        lambda t: sigma_min_estimate(J + t * dJ),
+    ):
+        h = 1e-6
+        fd = np.asarray((f(h) - f(-h)) / (2 * h))
+        tangent = np.asarray(jax.jvp(f, (0.0,), (1.0,))[1])
+        np.testing.assert_allclose(tangent, fd, rtol=2e-4, atol=1e-6 * np.abs(fd).max())
+    # reverse mode agrees with forward mode
+    g = jax.grad(lambda J_: jnp.sum(robust_solve(J_, xi) * c))(J)
+    f = lambda t: jnp.sum(robust_solve(J + t * dJ, xi) * c)  # noqa: E731
+    np.testing.assert_allclose(float(jnp.sum(g * dJ)), float(jax.jvp(f, (0.0,), (1.0,))[1]), 1e-9)

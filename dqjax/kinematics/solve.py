@@ -180,20 +180,114 @@ def _forward(L, inv_d, b):
     return y
 
 
+def _backward(L, inv_d, b):
+    """``L⁻ᵀ b`` (backward substitution only)."""
+    w = [None] * 6
+    for j in reversed(range(6)):
+        acc = sadd(b[j], *(sneg(smul(L[p, j], w[p])) for p in range(j + 1, 6)))
+        w[j] = smul(acc, inv_d[j])
+    return w
+
+
+def _iterate(L, inv_d, x):
+    """One inverse-iteration step ``A⁻¹x / ‖A⁻¹x‖``; returns ``(x_next, ‖A⁻¹x‖)``."""
+    y = _cho_solve(L, inv_d, x, boundaries=False)
+    inv_norm = jax.lax.rsqrt(sum(yi * yi for yi in y))
+    return [yi * inv_norm for yi in y], 1.0 / inv_norm
+
+
+def _start_vector():
+    return [1.0 / np.sqrt(6.0)] * 6
+
+
 def _sigma2_estimate(L, inv_d, iterations: int = ITERATIONS):
     """An upper bound of ``λ_min(A)`` from the factor ``A = L Lᵀ``: the Rayleigh quotient
     ``xᵀx / xᵀA⁻¹x = 1/‖L⁻¹ x‖²`` of ``x = A⁻ᵏ 1`` (``k = iterations`` inverse-iteration steps
     from the all-ones vector, normalised), and the smallest pivot ``L_jj²`` (pivots lie in
     ``[λ_min, λ_max]``): the smaller of the two."""
-    x = [1.0 / np.sqrt(6.0)] * 6
+    x = _start_vector()
     for _ in range(iterations):
-        x = _cho_solve(L, inv_d, x, boundaries=False)
-        inv_norm = jax.lax.rsqrt(sum(xi * xi for xi in x))
-        x = [xi * inv_norm for xi in x]
+        x, _ = _iterate(L, inv_d, x)
     u = _forward(L, inv_d, x)
     rayleigh = 1.0 / sum(ui * ui for ui in u)
     pivot = functools.reduce(jnp.minimum, [1.0 / (d * d) for d in inv_d])
     return jnp.minimum(rayleigh, pivot)
+
+
+def _floor(A0, dtype):
+    """The floor shift ``z₀ = FLOOR · eps · trace A₀`` (linear in ``A₀``)."""
+    eps = float(np.finfo(np.dtype(dtype)).eps)
+    return (FLOOR * eps) * sum(A0[j, j] for j in range(6))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _sigma2_of_gram(A0, iterations):
+    """``λ_min(A₀)`` estimated as :func:`_sigma2_estimate` of ``A₀ + z₀ I``, minus ``z₀``.
+
+    ``A₀`` is a dict of the 21 lower entries (arrays of one shape). Its tangent is exact but
+    written by hand (:func:`_sigma2_of_gram_jvp`): differentiating the inverse iterations and the
+    factorisation made the closed loop's gradient compile 3-4× longer."""
+    like = A0[0, 0]
+    z0 = _floor(A0, like.dtype)
+    L, inv_d = _cholesky(_shift(A0, z0))
+    return _sigma2_estimate(L, inv_d, iterations) - z0
+
+
+@_sigma2_of_gram.defjvp
+def _sigma2_of_gram_jvp(iterations, primals, tangents):
+    # With A = A₀ + z₀ I, y₀ the start vector and m_j = y₀ᵀ A⁻ʲ y₀, the Rayleigh quotient of
+    # k iterations is r = m_2k / m_(2k+1), and dm_j = −Σ_{i=1..j} y_iᵀ dA y_(j+1−i) with
+    # y_i = A⁻ⁱ y₀ = P_i ŷ_i (ŷ unit vectors, P_i the product of the iterations' norms), so
+    # dr = r (dm_2k/m_2k − dm_(2k+1)/m_(2k+1)); ratios of P are formed in logs (no overflow
+    # near a singular A). A pivot L_jj² = Schur complement has dL_jj² = wᵀ dA w with
+    # w = L_jj L⁻ᵀ e_j. Both are collected into one symmetric G with d(estimate) = Σ G ∘ dA
+    # (primal values only), so the tangent is 21 products, linear in dA.
+    (A0,) = primals
+    (dA0,) = tangents
+    like = A0[0, 0]
+    dtype = like.dtype
+    z0 = _floor(A0, dtype)
+    L, inv_d = _cholesky(_shift(A0, z0))
+    k = iterations
+    ys, log_p = [_start_vector()], [jnp.zeros_like(like)]
+    for _ in range(2 * k + 1):
+        y, n = _iterate(L, inv_d, ys[-1])
+        ys.append(y)
+        log_p.append(log_p[-1] + jnp.log(n))
+    c = sum(a * b for a, b in zip(ys[k], ys[k + 1], strict=True))  # ŷ_kᵀ ŷ_(k+1) > 0
+    log_m = {2 * k: 2 * log_p[k], 2 * k + 1: log_p[k] + log_p[k + 1] + jnp.log(c)}
+    u = _forward(L, inv_d, ys[k])
+    rayleigh = 1.0 / sum(ui * ui for ui in u)
+    # dr = Σ_(i,l) coef_(i,l) ŷ_iᵀ dA ŷ_l over the pairs of dm_2k and dm_(2k+1)
+    coef: dict[tuple[int, int], Array] = {}
+    for j, sign in ((2 * k, -1.0), (2 * k + 1, 1.0)):
+        for i in range(1, j + 1):
+            pair = (min(i, j + 1 - i), max(i, j + 1 - i))
+            term = sign * rayleigh * jnp.exp(log_p[i] + log_p[j + 1 - i] - log_m[j])
+            coef[pair] = coef[pair] + term if pair in coef else term
+    pivots = [1.0 / (d * d) for d in inv_d]
+    pivot = functools.reduce(jnp.minimum, pivots)
+    first, taken = [None] * 6, jnp.zeros(like.shape, bool)  # one-hot of the smallest pivot
+    for j in range(6):
+        hit = (pivots[j] == pivot) & ~taken
+        first[j], taken = hit.astype(dtype), taken | hit
+    w = [jnp.sqrt(pivot) * wj for wj in _backward(L, inv_d, first)]
+    use_rayleigh = rayleigh <= pivot
+    G = {}
+    for j in range(6):
+        for m in range(j + 1):
+            # a_j b_m + a_m b_j, symmetrised (an off-diagonal entry of A appears twice)
+            g_r = sum(
+                cf * (ys[a][j] * ys[b][m] + ys[a][m] * ys[b][j]) for (a, b), cf in coef.items()
+            )
+            g_p = 2.0 * w[j] * w[m]
+            if j == m:
+                g_r, g_p = 0.5 * g_r, 0.5 * g_p
+            G[j, m] = jnp.where(use_rayleigh, g_r, g_p)
+    # A = A₀ + z₀ I with z₀ = FLOOR eps tr A₀: dA_jj gains dz₀; the estimate subtracts z₀.
+    dz0_coef = float(FLOOR * np.finfo(np.dtype(dtype)).eps) * (sum(G[j, j] for j in range(6)) - 1)
+    tangent = sum(v * (G[key] + dz0_coef if key[0] == key[1] else G[key]) for key, v in dA0.items())
+    return jnp.minimum(rayleigh, pivot) - z0, tangent
 
 
 def variable_damping(sigma2, epsilon, lambda2_max):
@@ -223,10 +317,8 @@ def robust_solve_components(cols, xi, scheme: str, z, epsilon=None, lambda2_max=
     like = xi[0]
     A0 = _gram(cols)
     A0 = materialize({k: sarray(v, like) for k, v in A0.items()})
-    eps = float(np.finfo(np.dtype(like.dtype)).eps)
-    z0 = (FLOOR * eps) * sum(A0[j, j] for j in range(6))
-    L, inv_d = _cholesky(_shift(A0, z0))
-    sigma2 = jnp.maximum(_sigma2_estimate(L, inv_d) - z0, 0.0)
+    z0 = _floor(A0, like.dtype)
+    sigma2 = jnp.maximum(_sigma2_of_gram(A0, ITERATIONS), 0.0)
     lam2 = variable_damping(sigma2, epsilon, lambda2_max)
     L, inv_d = _cholesky(_shift(A0, materialize(z0 + lam2)))
     w = _cho_solve(L, inv_d, list(xi))
@@ -314,10 +406,7 @@ def _cols(J):
 def _sigma_jit(J, iterations):
     like = J[..., 0, 0]
     A0 = {k: sarray(v, like) for k, v in _gram(_cols(J)).items()}
-    eps = float(np.finfo(np.dtype(J.dtype)).eps)
-    z0 = (FLOOR * eps) * sum(A0[j, j] for j in range(6))
-    L, inv_d = _cholesky(_shift(A0, z0))
-    return safe_sqrt(jnp.maximum(_sigma2_estimate(L, inv_d, iterations) - z0, 0.0))
+    return safe_sqrt(jnp.maximum(_sigma2_of_gram(A0, iterations), 0.0))
 
 
 def sigma_min_estimate(
