@@ -48,16 +48,23 @@ def _trials(chain, batch, dtype, seed=0):
     return q0, forward_kinematics(chain, q1)
 
 
+LOOPS = ("default", "paper", "ideal-plant", "paper-solve")
+"""The loops ``--loops`` can time: ``default`` (the library's defaults: the panda plant and the
+flange-frame variable-damping solve), ``paper`` (the ideal plant and the paper's constant-damping
+spatial solve: the loop of the code before both existed, for like-for-like comparisons with older
+checkouts), and one change at a time for attribution: ``ideal-plant`` (default solve, ideal
+plant), ``paper-solve`` (panda plant, paper solve)."""
+
+
 def _loop_kwargs(loop: str) -> dict:
-    """The rollout's keyword arguments of a loop: ``default`` (the library's defaults: the panda
-    plant and the flange-frame variable-damping solve) or ``paper`` (the ideal plant and the
-    paper's constant-damping spatial solve: the loop of the code before both existed, for
-    like-for-like comparisons with older checkouts)."""
-    if loop == "default":
-        return {}
+    """The rollout's keyword arguments of a loop of :data:`LOOPS`."""
     from dqjax.kinematics.solve import PAPER_SOLVE
 
-    return {"plant": "ideal", "solve": PAPER_SOLVE}
+    plant = {"default": "panda", "paper": "ideal", "ideal-plant": "ideal", "paper-solve": "panda"}
+    kw: dict = {"plant": plant[loop]}
+    if loop in ("paper", "paper-solve"):
+        kw["solve"] = PAPER_SOLVE
+    return kw
 
 
 def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop="default"):
@@ -199,9 +206,10 @@ def main(argv=None):
         "--loops",
         nargs="+",
         default=["default"],
-        choices=["default", "paper"],
+        choices=LOOPS,
         help="default: panda plant + variable-damping flange solve (the library's defaults); "
-        "paper: ideal plant + the paper's constant-damping spatial solve (the older code's loop)",
+        "paper: ideal plant + the paper's constant-damping spatial solve (the older code's loop); "
+        "ideal-plant, paper-solve: one of the two changes at a time",
     )
     p.add_argument(
         "--processes",
