@@ -20,7 +20,7 @@ A code cell that produces no output by design (imports, definitions) carries the
 committed notebook has any other code cell without outputs.
 
 Sizes: the notebooks' full sizes take about a minute each on the 2-core development CPU
-(``gain_tuning`` the longest: 60 Adam iterations of 128 trials × 1,500 steps); set
+(``gain_tuning`` the longest: 25 Adam iterations of 64 trials × 400 steps at 250 Hz); set
 ``JAX_PLATFORMS=cpu`` to keep them off a GPU.
 """
 

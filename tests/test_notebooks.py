@@ -58,11 +58,6 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     assert images, "the notebook should show at least one figure"
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="the notebooks are committed without outputs until `make notebooks` is run on the "
-    "final code (notebooks/execute.py); remove this marker once they are",
-)
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_committed_notebook_has_outputs(path):
     """Every code cell of the committed file has outputs (a figure, a table, printed numbers),
