@@ -478,8 +478,8 @@ def estimate(cfg: SweepConfig, memory: int | None = None) -> dict[str, Any]:
     """Size and memory estimate of the sweep ``cfg`` (a validated config).
 
     Keys: ``steps`` (per trial), ``settings`` (controller × gain settings), ``trial_steps``
-    (trials × settings × steps), ``rows`` (rows of the result table), ``chunk_rows`` (the largest
-    rollout batch: chunk trials × the settings of the controller with the most), ``workers``
+    (trials × settings × steps), ``rows`` (rows of the result table), ``chunk_rows`` (the
+    rollout batch: chunk trials × every setting, one batch per chunk), ``workers``
     (processes computing chunks at once), and bytes: ``sampler_bytes`` (drawing the trials),
     ``trials_bytes`` (the drawn trials, kept in the parent and in every worker), ``chunk_bytes``
     (the chunks computed at once), ``table_bytes`` (the result table), ``peak_bytes`` =
@@ -491,7 +491,7 @@ def estimate(cfg: SweepConfig, memory: int | None = None) -> dict[str, Any]:
     counts = count_settings(cfg)
     n_settings = max(1, sum(counts.values()))
     width = min(cfg.chunk_size, cfg.trials)
-    widest = max(counts.values(), default=1)
+    widest = n_settings  # a chunk is one batch of every controller and setting
     trial_steps = cfg.trials * n_settings * cfg.steps
     workers = cfg.workers
     if workers == 0:  # automatic: one per core on the CPU for large sweeps (dqjax.sweep)

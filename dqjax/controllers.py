@@ -67,6 +67,8 @@ __all__ = [
     "CONTROLLERS",
     "get_controller",
     "validate_gains",
+    "gain_union",
+    "gain_table",
 ]
 
 COMPONENTS = (
@@ -539,3 +541,23 @@ def validate_gains(
                 )
         out[n] = arr
     return out
+
+
+def gain_union(controllers) -> tuple[str, ...]:
+    """Every gain name that one of ``controllers`` reads, in first-seen order: the gains of a
+    batch whose rows run different laws (``dqjax.rollout(chain, (c1, c2, ...), ...,
+    controller_index=...)``)."""
+    return tuple(dict.fromkeys(n for c in controllers for n in get_controller(c).gain_names))
+
+
+def gain_table(controllers) -> dict[str, np.ndarray]:
+    """Per gain name of :func:`gain_union`, the default of each controller ``(L,)``: its own
+    default where it reads the gain, else the first reader's (a finite, harmless value that the
+    controller ignores: every law is evaluated on every row of a mixed batch, and a NaN there
+    would poison gradients through the element-wise selection)."""
+    ctrls = [get_controller(c) for c in controllers]
+    table = {}
+    for name in gain_union(ctrls):
+        first = next(c.default_gains[name] for c in ctrls if name in c.gain_names)
+        table[name] = np.asarray([float(c.default_gains.get(name, first)) for c in ctrls])
+    return table

@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from dqjax import defaults, dq
-from dqjax.controllers import CONTROLLERS, Controller, get_controller
+from dqjax.controllers import CONTROLLERS, Controller, gain_table, get_controller
 from dqjax.errors import InputError, InputTypeError
 from dqjax.loop import metric_names, rollout, split_plant_options
 
@@ -375,9 +375,14 @@ def setting_label(gains: Mapping[str, float]) -> str:
     return " ".join(f"{k}={float(v):g}" for k, v in gains.items())
 
 
-def _chunk_metrics(model, ctrl, gains, q0, goal, run_kwargs) -> dict[str, np.ndarray]:
-    """Metrics of one chunk's rollout as numpy arrays."""
-    res = rollout(model, ctrl, gains, q0, goal, **run_kwargs)
+def _chunk_metrics(model, laws, rows, q0, goal, run_kwargs) -> dict[str, np.ndarray]:
+    """Metrics of one batch's rollout as numpy arrays: ``rows`` holds the batch's per-row gains,
+    law index and plant parameters (:func:`_run_chunks`)."""
+    gains, law, plant_params = rows
+    res = rollout(
+        model, laws, gains, q0, goal, controller_index=law if len(laws) > 1 else None,
+        plant_options=plant_params, **run_kwargs,
+    )  # fmt: skip
     return {k: np.asarray(v) for k, v in res.metrics.items()}
 
 
@@ -393,19 +398,44 @@ def _worker_chunk_metrics(*args) -> dict[str, np.ndarray]:
     return _chunk_metrics(_WORKER_MODEL[0], *args)
 
 
+def _row_gains(gains: Mapping[str, float], union: Mapping[str, np.ndarray], law: int):
+    """A setting's gains completed with the defaults (for law ``law``) of every other gain of
+    the batch's laws (``dqjax.controllers.gain_table``)."""
+    return {name: float(gains.get(name, defaults_[law])) for name, defaults_ in union.items()}
+
+
+class _Setting(NamedTuple):
+    """One row group of a compiled batch: a law (index into the batch's laws), its complete
+    gains (every gain of the batch's laws: the law's own, the others' defaults) and the plant's
+    numeric parameters."""
+
+    law: int
+    gains: dict[str, float]
+    plant_params: dict[str, float]
+
+
 def _run_chunks(
-    model, ctrl, settings, q0, goal, size, run_kwargs, progress, pool=None
+    model, laws, settings, q0, goal, size, run_kwargs, progress, pool=None
 ) -> dict[str, np.ndarray]:
     """Run every (setting, trial) pair in batches of ``size`` rows (the last one padded with its
     last row, so every batch has one shape); returns metrics as ``(S·N,)`` arrays.
 
-    With ``pool`` (a :class:`dqjax.parallel.CoreWorkers` holding ``model``) the batches run in its
-    worker processes, as they become free."""
+    Every setting of the batch's laws and plant parameters shares one compiled program: the law
+    index, the gains and the plant's numbers are per-row data (``dqjax.rollout`` with several
+    controllers). With ``pool`` (a :class:`dqjax.parallel.CoreWorkers` holding ``model``) the
+    batches run in its worker processes, as they become free."""
     n = q0.shape[0]
     total = len(settings) * n
-    gain_rows = {
-        name: np.repeat(np.asarray([s[name] for s in settings], float), n)
-        for name in ctrl.gain_names
+    per_row = {
+        "law": np.repeat(np.asarray([s.law for s in settings], np.int32), n),
+        "gains": {
+            name: np.repeat(np.asarray([s.gains[name] for s in settings], float), n)
+            for name in settings[0].gains
+        },
+        "plant": {
+            name: np.repeat(np.asarray([s.plant_params[name] for s in settings], float), n)
+            for name in settings[0].plant_params
+        },
     }
     trial_rows = np.tile(np.arange(n), len(settings))
     dtype = q0.dtype
@@ -414,18 +444,26 @@ def _run_chunks(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(starts), desc=f"{ctrl.name}", leave=False)
+        bar = tqdm(total=len(starts), desc="rollouts", leave=False)
 
     def task(a):
         b = min(a + size, total)
         idx = np.arange(a, a + size)
         idx = np.where(idx < b, idx, b - 1)  # pad the last batch with its last row: no recompile
         rows = trial_rows[idx]
+        to = (
+            (lambda v: np.asarray(v, dtype))
+            if pool is not None
+            else (lambda v: jnp.asarray(v, dtype))
+        )
+        batch = (
+            {k: to(v[idx]) for k, v in per_row["gains"].items()},
+            per_row["law"][idx],
+            {k: to(v[idx]) for k, v in per_row["plant"].items()},
+        )
         if pool is not None:  # numpy travels to the worker; the model is already there
-            g = {k: np.asarray(v[idx], dtype) for k, v in gain_rows.items()}
-            return (ctrl, g, np.asarray(q0[rows]), np.asarray(goal[rows]), run_kwargs)
-        g = {k: jnp.asarray(v[idx], dtype) for k, v in gain_rows.items()}
-        return (ctrl, g, q0[rows], goal[rows], run_kwargs)
+            return (laws, batch, np.asarray(q0[rows]), np.asarray(goal[rows]), run_kwargs)
+        return (laws, batch, q0[rows], goal[rows], run_kwargs)
 
     done: dict[int, dict[str, np.ndarray]] = {}
     if pool is None:
@@ -439,6 +477,24 @@ def _run_chunks(
     if bar is not None:
         bar.close()
     return {k: np.concatenate([done[i][k] for i in range(len(starts))]) for k in done[0]}
+
+
+def _plant_groups(model, plants_) -> list[tuple[Any, list[int], list[dict[str, float]]]]:
+    """The plant specifications grouped by structure: ``(plant, spec indices, numeric
+    parameters of each)``. Plants that differ only in numbers (the lag's ``tau``) are one
+    compiled plant with per-row parameters; their name, flags and mode decide the program."""
+    groups: list[tuple[Any, list[int], list[dict[str, float]]]] = []
+    for j, (name, options) in enumerate(plants_):
+        plant, params = split_plant_options(model, name, dict(options))
+        numbers = {k: float(v) for k, v in params.items()}
+        for p, members, values in groups:
+            if p == plant:
+                members.append(j)
+                values.append(numbers)
+                break
+        else:
+            groups.append((plant, [j], [numbers]))
+    return groups
 
 
 def _settings_list(controllers, gains, settings) -> list[tuple[Controller, dict[str, float]]]:
@@ -546,61 +602,68 @@ def evaluate(
     desc = _descriptors(model, trials, q0.dtype)
     seed_value = -1 if seed is None else int(seed)
     pool = _worker_pool(workers, model, q0.dtype)
-    # The settings of one controller run together (one compiled program per controller and plant).
-    by_ctrl: dict[str, list[int]] = {}
-    for i, (c, _) in enumerate(pairs):
-        by_ctrl.setdefault(c.name, []).append(i)
+    # One compiled program per plant structure: every controller, gain setting and plant
+    # parameter of it is per-row data of the same batches.
+    laws = tuple(dict.fromkeys(c for c, _ in pairs))
+    law_of = {c: i for i, c in enumerate(laws)}
+    union = gain_table(laws)
     frames: list[pd.DataFrame] = []
+    metrics_of: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    run_kwargs = dict(
+        dt=dt,
+        steps=steps,
+        tolerance=tolerance,
+        damping=damping,
+        backend=backend,
+        goal_tolerance=goal_tolerance,
+        solve=solve,
+    )
     with pool if pool is not None else contextlib.nullcontext():  # stops the workers
-        for (pname, popts), pcols in zip(plants_, plant_cols, strict=True):
-            run_kwargs = dict(
-                plant=pname,
-                plant_options=popts,
-                dt=dt,
-                steps=steps,
-                tolerance=tolerance,
-                damping=damping,
-                backend=backend,
-                goal_tolerance=goal_tolerance,
-                solve=solve,
-            )
-            metrics_of: dict[int, dict[str, np.ndarray]] = {}
-            for indices in by_ctrl.values():
-                ctrl = pairs[indices[0]][0]
-                gains_list = [pairs[i][1] for i in indices]
-                size = int(chunk_size) if pad else min(int(chunk_size), len(indices) * n)
-                m = _run_chunks(model, ctrl, gains_list, q0, goal, size, run_kwargs, progress, pool)
-                for j, i in enumerate(indices):
-                    metrics_of[i] = {k: v[j * n : (j + 1) * n] for k, v in m.items()}
-            for i, (c, g) in enumerate(pairs):
-                cols: dict[str, Any] = {
-                    "trial": np.arange(n) + int(trial_offset),
-                    "controller": np.full(n, c.name),
-                    "setting_index": np.full(n, i),
-                    "setting": np.full(n, setting_label(g)),
-                }
-                for name in GAIN_COLUMNS:
-                    cols[name] = np.full(n, float(g[name]) if name in g else np.nan)
-                cols["plant"] = np.full(n, pname)
-                for k in plant_names:
-                    v = pcols.get(k, _missing_like(next(pc[k] for pc in plant_cols if k in pc)))
-                    cols[k] = np.full(n, v)
-                cols.update(
-                    dt=np.full(n, float(dt)),
-                    steps=np.full(n, int(steps)),
-                    seed=np.full(n, seed_value),
-                    backend=np.full(n, backend),
-                    tol_pos=np.full(n, float(tolerance[0])),
-                    tol_rot=np.full(n, float(tolerance[1])),
-                    damping=np.full(n, float(damping)),
-                    solve_frame=np.full(n, solve.frame),
-                    damping_scheme=np.full(n, solve.damping),
-                    epsilon=np.full(n, float(solve.epsilon)),
-                    lambda2_max=np.full(n, float(solve.lambda2_max)),
+        for plant_obj, members, numbers in _plant_groups(model, plants_):
+            keys = [(j, i) for j in members for i in range(len(pairs))]
+            rows = [
+                _Setting(
+                    law=law_of[pairs[i][0]],
+                    gains=_row_gains(pairs[i][1], union, law_of[pairs[i][0]]),
+                    plant_params=numbers[members.index(j)],
                 )
-                cols.update(desc)
-                cols.update(metrics_of[i])
-                frames.append(pd.DataFrame(cols))
+                for j, i in keys
+            ]  # fmt: skip
+            size = int(chunk_size) if pad else min(int(chunk_size), len(rows) * n)
+            kw = dict(run_kwargs, plant=plant_obj)
+            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool)
+            for r, key in enumerate(keys):
+                metrics_of[key] = {k: v[r * n : (r + 1) * n] for k, v in m.items()}
+    for j, ((pname, _), pcols) in enumerate(zip(plants_, plant_cols, strict=True)):
+        for i, (c, g) in enumerate(pairs):
+            cols: dict[str, Any] = {
+                "trial": np.arange(n) + int(trial_offset),
+                "controller": np.full(n, c.name),
+                "setting_index": np.full(n, i),
+                "setting": np.full(n, setting_label(g)),
+            }
+            for name in GAIN_COLUMNS:
+                cols[name] = np.full(n, float(g[name]) if name in g else np.nan)
+            cols["plant"] = np.full(n, pname)
+            for k in plant_names:
+                v = pcols.get(k, _missing_like(next(pc[k] for pc in plant_cols if k in pc)))
+                cols[k] = np.full(n, v)
+            cols.update(
+                dt=np.full(n, float(dt)),
+                steps=np.full(n, int(steps)),
+                seed=np.full(n, seed_value),
+                backend=np.full(n, backend),
+                tol_pos=np.full(n, float(tolerance[0])),
+                tol_rot=np.full(n, float(tolerance[1])),
+                damping=np.full(n, float(damping)),
+                solve_frame=np.full(n, solve.frame),
+                damping_scheme=np.full(n, solve.damping),
+                epsilon=np.full(n, float(solve.epsilon)),
+                lambda2_max=np.full(n, float(solve.lambda2_max)),
+            )
+            cols.update(desc)
+            cols.update(metrics_of[j, i])
+            frames.append(pd.DataFrame(cols))
     table = _per_bulge(pd.concat(frames, ignore_index=True))
     table = _nan_free(failure_causes(model, table))
     return Results(table=table, summary=summarize(table, by=by) if summary else None)

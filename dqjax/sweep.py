@@ -579,8 +579,9 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
     """The table rows of trials ``[start, stop)``: :func:`dqjax.results.evaluate` of those trials
     with every (controller, gains) setting of the sweep.
 
-    Every batch is padded to ``min(chunk_size, trials)`` rows, so every chunk (the last, shorter
-    one included) reuses the programs compiled for the first.
+    A chunk is one batch of ``min(chunk_size, trials) × settings`` rows (every controller and
+    gain setting as per-row data), the last, shorter chunk padded to it, so the whole sweep runs
+    one compiled rollout.
     """
     from dqjax.kinematics.solve import Solve  # noqa: PLC0415
     from dqjax.results import evaluate  # noqa: PLC0415
@@ -595,7 +596,7 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
         plant_options=plant_options,
         dt=cfg.dt,
         steps=cfg.steps,
-        chunk_size=min(cfg.chunk_size, cfg.trials),
+        chunk_size=min(cfg.chunk_size, cfg.trials) * max(1, len(ctx.settings)),
         pad=True,
         seed=cfg.seed,
         tolerance=(cfg.pos_tol, cfg.rot_tol),

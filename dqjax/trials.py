@@ -318,52 +318,92 @@ def check_reachability(
     if goal.shape != (q0.shape[0], 8):
         raise InputError(f"goal must have shape ({q0.shape[0]}, 8), got {tuple(goal.shape)}")
     centre_np, radius = workspace_radius(chain)
-    centre = jnp.asarray(centre_np, q0.dtype)
+    tol = (float(pos_tol), float(rot_tol))
     # First the start alone, which reaches most goals; then the random restarts, only for the goals
-    # it did not reach (each goal keeps the restart seeds it would have had in one pass).
-    first = _check(chain, q0[None], goal, iterations, pos_tol, rot_tol, centre, radius)
-    retry = np.flatnonzero(np.asarray(first.reason) == UNREACHABLE)
-    if restarts <= 0 or retry.size == 0:
-        return first._replace(from_start=first.valid)
-    kin = _kin()
-    seeds = kin.sample_configurations(chain, key, (restarts, q0.shape[0]), margin, q0.dtype)
-    # Padded to a power of two (at least 8) by repeating the last goal: few compiled shapes.
-    size = max(8, 1 << int(retry.size - 1).bit_length())
-    padded = jnp.asarray(np.concatenate([retry, np.full(size - retry.size, retry[-1])]))
-    again = _check(
-        chain, seeds[:, padded], goal[padded], iterations, pos_tol, rot_tol, centre, radius
+    # it did not reach (each goal keeps the restart seeds it would have had in one pass). Both
+    # passes run one compiled IK program on blocks of one shape (:func:`_ik_blocks`).
+    m = q0.shape[0]
+    block = ik_block(m)
+    where = (np.asarray(centre_np, q0.dtype), radius)
+    q_sol, pos, rot, ok, inside, finite = _ik_blocks(chain, q0, goal, iterations, tol, where, block)
+    goal_np = np.asarray(goal)
+    reason = np.where(
+        ~finite, NONFINITE, np.where(~inside, OUTSIDE_WORKSPACE, np.where(ok, VALID, UNREACHABLE))
+    ).astype(np.int32)
+    from_start = reason == VALID
+    retry = np.flatnonzero(reason == UNREACHABLE)
+    if restarts > 0 and retry.size:
+        kin = _kin()
+        seeds = kin.sample_configurations(chain, key, (restarts, m), margin, q0.dtype)
+        # rows restart-major per goal: (goal g, restart r) -> row g * restarts + r
+        seeds_r = np.asarray(seeds)[:, retry].transpose(1, 0, 2).reshape(-1, q0.shape[-1])
+        goals_r = np.repeat(goal_np[retry], restarts, axis=0)
+        q_r, pos_r, rot_r, ok_r, _, _ = _ik_blocks(
+            chain, seeds_r, goals_r, iterations, tol, where, block
+        )
+        shape = (retry.size, restarts)
+        ok_r, pos_r, rot_r = ok_r.reshape(shape), pos_r.reshape(shape), rot_r.reshape(shape)
+        # the first converged seed, else the one with the smallest error
+        score = np.where(ok_r, np.arange(restarts) - restarts, pos_r + rot_r)
+        best = np.argmin(score, axis=1)
+        pick = np.arange(retry.size) * restarts + best
+        q_sol[retry] = q_r[pick]
+        pos[retry] = pos_r[np.arange(retry.size), best]
+        rot[retry] = rot_r[np.arange(retry.size), best]
+        reason[retry] = np.where(ok_r.any(axis=1), VALID, UNREACHABLE)
+    dtype = q0.dtype
+    return Reachability(
+        valid=jnp.asarray(reason == VALID),
+        reason=jnp.asarray(reason),
+        q_goal=jnp.asarray(q_sol, dtype),
+        pos_err=jnp.asarray(pos, dtype),
+        rot_err=jnp.asarray(rot, dtype),
+        from_start=jnp.asarray(from_start),
     )
-    rows, again = padded[: retry.size], jax.tree.map(lambda x: x[: retry.size], again)
-    # Where the start failed: the restarts' result (valid if one converged, else their best try).
-    merged = [f.at[rows].set(a) for f, a in zip(first, again, strict=True)]
-    out = Reachability(*merged)
-    return out._replace(from_start=first.valid)
+
+
+IK_BLOCK = 1 << 16
+"""Rows of the largest IK block of :func:`check_reachability` (memory, not speed)."""
+
+
+def ik_block(m: int) -> int:
+    """Rows per IK call of a check of ``m`` goals: ``m`` rounded up to a multiple of 8, at most
+    :data:`IK_BLOCK`. Both passes (the start, then the restarts of the goals it missed) run in
+    blocks of this one shape, so a sampler compiles its IK once (a sampler's rounds all check
+    the same number of candidates)."""
+    return min(-(-int(m) // 8) * 8, IK_BLOCK)
+
+
+def _ik_blocks(chain, seeds, goal, iterations, tol, sphere, block):
+    """IK from each row's seed ``(M, n)`` to its goal ``(M, 8)`` in blocks of ``block`` rows (the
+    last one padded with its last row): :func:`_ik_rows`'s arrays in numpy.
+
+    A row's result does not depend on the others (a converged seed stops moving; the loop ends
+    when every row has, or after ``iterations``), so blocking changes nothing but the shape."""
+    seeds, goal = np.asarray(seeds), np.asarray(goal)
+    rows = seeds.shape[0]
+    parts = []
+    for a in range(0, rows, block):
+        idx = np.minimum(np.arange(a, a + block), rows - 1)
+        out = _ik_rows(
+            chain, jnp.asarray(seeds[idx]), jnp.asarray(goal[idx]), iterations, *tol, *sphere
+        )
+        parts.append([np.asarray(x)[: min(block, rows - a)] for x in out])
+    return tuple(np.concatenate(c) for c in zip(*parts, strict=True))
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
-def _check(chain, seeds, goal, iterations, pos_tol, rot_tol, centre, radius):
-    """IK from every seed ``(R, N, n)`` towards ``goal (N, 8)``; the verdict per goal."""
+def _ik_rows(chain, seeds, goal, iterations, pos_tol, rot_tol, centre, radius):
+    """IK from every seed ``(M, n)`` towards its goal ``(M, 8)``: ``(q, pos_err, rot_err, ok,
+    inside, finite)``, ``ok`` the solution within the tolerances and the joint limits,
+    ``inside`` the goal within the workspace sphere ``(centre, radius)``, ``finite`` goal and
+    seed finite."""
     kin = _kin()
-    q_sol, pos, rot = _ik_loop(
-        chain, seeds, goal[None], iterations, 1e-4, 0.3, tol=(pos_tol, rot_tol)
-    )
+    q_sol, pos, rot = _ik_loop(chain, seeds, goal, iterations, 1e-4, 0.3, tol=(pos_tol, rot_tol))
     ok = (pos <= pos_tol) & (rot <= rot_tol) & ~jnp.any(kin.limit_violations(chain, q_sol), -1)
-    # first converged seed, else the one with the smallest error
-    n_seeds = seeds.shape[0]
-    score = jnp.where(ok, jnp.arange(n_seeds)[:, None] - n_seeds, pos + rot)
-    best = jnp.argmin(score, axis=0)
-    q_goal = jnp.take_along_axis(q_sol, best[None, :, None], 0)[0]
-    pos_b = jnp.take_along_axis(pos, best[None], 0)[0]
-    rot_b = jnp.take_along_axis(rot, best[None], 0)[0]
-    reached = jnp.any(ok, axis=0)
-    inside = safe_norm(dq.translation(goal) - centre) <= radius
-    finite = jnp.all(jnp.isfinite(goal), -1) & jnp.all(jnp.isfinite(seeds[0]), -1)
-    reason = jnp.where(
-        ~finite,
-        NONFINITE,
-        jnp.where(~inside, OUTSIDE_WORKSPACE, jnp.where(reached, VALID, UNREACHABLE)),
-    ).astype(jnp.int32)
-    return Reachability(reason == VALID, reason, q_goal, pos_b, rot_b, reason == VALID)
+    inside = safe_norm(dq.translation(goal) - centre.astype(goal.dtype)) <= radius
+    finite = jnp.all(jnp.isfinite(goal), -1) & jnp.all(jnp.isfinite(seeds), -1)
+    return q_sol, pos, rot, ok, inside, finite
 
 
 def _uniform_ball(key, shape, radius, dtype):

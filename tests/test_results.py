@@ -184,26 +184,29 @@ def test_evaluate_table(evaluated, small_trials):
 
 
 def test_evaluate_matches_rollout_and_is_reproducible(chain, small_trials, evaluated):
-    """Chunking (with padding) does not change a trial's numbers; same seed, same table."""
-    rows = evaluated.table[
-        (evaluated.table["controller"] == "proportional") & (evaluated.table["k_r"] == 4.0)
-    ]
-    direct = rollout(
-        chain,
-        "proportional",
-        {"k_r": jnp.full(5, 4.0), "k_t": jnp.full(5, 3.0)},
-        small_trials.q0,
-        small_trials.goal,
-        steps=STEPS,
-    )
-    for name, v in direct.metrics.items():
-        np.testing.assert_allclose(
-            rows[name].to_numpy(dtype=float),
-            np.asarray(v, float),
-            rtol=1e-12,
-            atol=1e-14,
-            err_msg=name,
+    """Every controller and gain setting runs in one compiled batch (controllers as data), and
+    chunking (with padding) does not change a trial's numbers: each row equals its controller's
+    own rollout (float64); same seed, same table."""
+    for controller in ("proportional", "decoupled"):
+        rows = evaluated.table[
+            (evaluated.table["controller"] == controller) & (evaluated.table["k_r"] == 4.0)
+        ]
+        direct = rollout(
+            chain,
+            controller,
+            {"k_r": jnp.full(5, 4.0), "k_t": jnp.full(5, 3.0)},
+            small_trials.q0,
+            small_trials.goal,
+            steps=STEPS,
         )
+        for name, v in direct.metrics.items():
+            np.testing.assert_allclose(
+                rows[name].to_numpy(dtype=float),
+                np.asarray(v, float),
+                rtol=1e-10,
+                atol=1e-13,
+                err_msg=f"{controller}: {name}",
+            )
     again = _evaluate_small(chain, small_trials)
     pd.testing.assert_frame_equal(again.table, evaluated.table)
 

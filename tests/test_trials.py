@@ -259,13 +259,20 @@ def test_restarts_only_where_the_start_fails_match_one_pass_over_every_seed(chai
     res = T.check_reachability(chain, k2, q0, goal)
     seeds = sample_configurations(chain, k2, (8, 48), 0.0, jnp.float64)
     centre, radius = T.workspace_radius(chain)
-    one_pass = T._check(
-        chain, jnp.concatenate([q0[None], seeds]), goal, 200, 1e-3, 1e-3,
-        jnp.asarray(centre), radius,
-    )  # fmt: skip
+    # one pass: every (seed, goal) pair in one IK call of another shape, start first
+    every = jnp.concatenate([q0[None], seeds]).reshape(-1, 7)
+    _, _, _, ok, inside, _ = T._ik_rows(
+        chain, every, jnp.tile(goal, (9, 1)), 200, 1e-3, 1e-3, jnp.asarray(centre), radius
+    )
+    reached = np.asarray(ok).reshape(9, 48).any(axis=0)
+    inside = np.asarray(inside)[:48]
+    one_pass_reason = np.where(
+        ~inside, T.OUTSIDE_WORKSPACE, np.where(reached, T.VALID, T.UNREACHABLE)
+    )
     valid, from_start = np.asarray(res.valid), np.asarray(res.from_start)
-    np.testing.assert_array_equal(valid, np.asarray(one_pass.valid))
-    np.testing.assert_array_equal(np.asarray(res.reason), np.asarray(one_pass.reason))
+    np.testing.assert_array_equal(valid, reached & inside)
+    np.testing.assert_array_equal(np.asarray(res.reason), one_pass_reason)
+    np.testing.assert_array_equal(from_start, np.asarray(ok)[:48] & inside)
     assert from_start.sum() >= 1 and (valid & ~from_start).sum() >= 3  # both paths are used
     for i in np.flatnonzero(valid):
         pos, rot = pose_errors(chain, res.q_goal[i], goal[i])

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -31,8 +31,8 @@ from jax import Array, lax
 from jaxtyping import ArrayLike, Float
 
 from dqjax import defaults, dq
-from dqjax.controllers import Controller, get_controller, validate_gains
-from dqjax.errors import InputError
+from dqjax.controllers import Controller, gain_table, gain_union, get_controller, validate_gains
+from dqjax.errors import InputError, InputTypeError
 from dqjax.kinematics.chain import is_concrete
 from dqjax.kinematics.solve import Solve
 from dqjax.loop import accumulate as A
@@ -120,8 +120,9 @@ def _scan(body, carry, length: int, static: _Static):
     return carry
 
 
-def _core(chain, gains, q0, goal, scalars, plant_params, static: _Static):
-    """The traced rollout over a flat batch ``q0 (B, n)``, ``goal (B, 8)`` or ``(B, K, 8)``.
+def _core(chain, gains, q0, goal, scalars, plant_params, law, static: _Static):
+    """The traced rollout over a flat batch ``q0 (B, n)``, ``goal (B, 8)`` or ``(B, K, 8)``
+    (``law``: the ``(B,)`` law index of each row, ``None`` for a single law).
 
     Returns ``(metrics, records, objective_terms)``; ``records`` is ``None`` without recording and
     ``objective_terms`` ``None`` unless the configuration accumulates the objective.
@@ -130,7 +131,7 @@ def _core(chain, gains, q0, goal, scalars, plant_params, static: _Static):
     with cfg.trace_context():
         dt, tol_pos, tol_rot, damping, goal_tol, epsilon, lambda2_max = scalars
         params = StepParams(
-            gains, plant_params, dt, tol_pos, tol_rot, damping, goal_tol, epsilon, lambda2_max
+            gains, plant_params, dt, tol_pos, tol_rot, damping, goal_tol, epsilon, lambda2_max, law
         )
         N = static.steps
         carry, goal_final = init_carry(cfg, q0, goal, params, N)
@@ -191,8 +192,7 @@ def _differentiable(static: _Static) -> _Static:
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _run(static: _Static, chain_static, args):
     chain = chain_static if chain_static is not None else args[0]
-    gains, q0, goal, scalars, plant_params = args[1:]
-    return _core(chain, gains, q0, goal, scalars, plant_params, static=static)
+    return _core(chain, *args[1:], static=static)
 
 
 def _run_fwd(static, chain_static, args):
@@ -204,8 +204,7 @@ def _run_bwd(static, chain_static, args, cotangent):
 
     def f(a):
         chain = chain_static if chain_static is not None else a[0]
-        gains, q0, goal, scalars, plant_params = a[1:]
-        return _core(chain, gains, q0, goal, scalars, plant_params, static=slow)
+        return _core(chain, *a[1:], static=slow)
 
     _, vjp = jax.vjp(f, args)
     return vjp(cotangent)
@@ -261,11 +260,86 @@ def split_plant_options(chain, name: str | Plant, options: Mapping[str, Any]):
     return plant, params
 
 
-def _prepare_gains(controller: Controller, gains, dtype, batch: tuple[int, ...]):
-    merged = validate_gains(controller, gains)
+def _controllers(controller) -> tuple[Controller, ...]:
+    """The laws of a rollout: one name or ``Controller``, or a sequence of them."""
+    if isinstance(controller, (str, Controller)):
+        return (get_controller(controller),)
+    try:
+        ctrls = tuple(get_controller(c) for c in controller)
+    except TypeError:
+        raise InputError(
+            f"controller must be a name, a Controller or a sequence of them, got {controller!r}"
+        ) from None
+    if not ctrls:
+        raise InputError("controller: expected at least one controller")
+    names = [c.name for c in ctrls]
+    if len(set(names)) != len(names):
+        raise InputError(f"controller: each controller may appear once, got {names}")
+    return ctrls
+
+
+def _validate_gains(ctrls: tuple[Controller, ...], gains) -> dict[str, Any]:
+    """The gains of a single law (``validate_gains``: defaults filled), or of several: every
+    given gain checked (a name no law reads is an error), missing ones ``None`` (per-row
+    defaults, :func:`_flat_gains`)."""
+    if len(ctrls) == 1:
+        return validate_gains(ctrls[0], gains)
+    gains = {} if gains is None else gains
+    if not isinstance(gains, Mapping):
+        raise InputTypeError(f"gains must be a dict of arrays, got {type(gains).__name__}")
+    names = gain_union(ctrls)
+    unknown = sorted(set(gains) - set(names))
+    if unknown:
+        raise InputError(
+            f"unknown gain(s) {unknown} for controllers {[c.name for c in ctrls]}; "
+            f"expected {list(names)}"
+        )
+    out: dict[str, Any] = {}
+    for name in names:
+        if name in gains:  # checked (finite, >= 0) by the first law that reads it
+            reader = next(c for c in ctrls if name in c.gain_names)
+            out[name] = validate_gains(reader, {name: gains[name]})[name]
+        else:
+            out[name] = None
+    return out
+
+
+def _controller_index(ctrls, index):
+    """The ``(...)`` int32 law index of each trial (``None`` for a single law)."""
+    if len(ctrls) == 1:
+        if index is None:
+            return None
+        value = _concrete(index)
+        if value is None or np.any(np.asarray(value) != 0):
+            raise InputError("controller_index: with a single controller every index must be 0")
+        return None
+    if index is None:
+        raise InputError(
+            f"controller_index is required with several controllers "
+            f"({[c.name for c in ctrls]}): the index of each trial's controller"
+        )
+    index = jnp.asarray(index)
+    if not jnp.issubdtype(index.dtype, jnp.integer):
+        raise InputTypeError(f"controller_index must be integers, got dtype {index.dtype}")
+    value = _concrete(index)
+    if value is not None and value.size and (value.min() < 0 or value.max() >= len(ctrls)):
+        raise InputError(
+            f"controller_index must lie in [0, {len(ctrls) - 1}] (one of "
+            f"{[c.name for c in ctrls]}), got values in [{value.min()}, {value.max()}]"
+        )
+    return index.astype(jnp.int32)
+
+
+def _flat_gains(ctrls, merged, law, dtype, batch: tuple[int, ...]):
+    """The gains as scalars or flat ``(size,)`` arrays; a gain missing from a mixed batch takes
+    each row's own law's default (:func:`dqjax.controllers.gain_table`)."""
     flat = {}
     size = int(np.prod(batch, dtype=np.int64))
+    table = gain_table(ctrls) if len(ctrls) > 1 else {}
     for name, value in merged.items():
+        if value is None:  # each row's own default; ``law`` is already flat
+            flat[name] = jnp.asarray(table[name], dtype)[law]
+            continue
         v = jnp.asarray(value, dtype)
         if v.ndim == 0:
             flat[name] = v
@@ -317,7 +391,7 @@ def _check_unit_goals(goal) -> None:
 
 class _Prepared(NamedTuple):
     static: _Static
-    args: tuple  # (gains, q0, goal, scalars, plant_params), flat batch
+    args: tuple  # (gains, q0, goal, scalars, plant_params, law), flat batch
     batch: tuple[int, ...]
     size: int
     n: int
@@ -360,9 +434,11 @@ def _prepare(
     fusion_boundaries,
     normalize_goal=False,
     solve=None,
+    controller_index=None,
 ) -> _Prepared:
     """Check and flatten the arguments of :func:`rollout` (and :func:`run_objective`)."""
-    ctrl = get_controller(controller)
+    ctrls = _controllers(controller)
+    law = _controller_index(ctrls, controller_index)
     solve = as_solve(solve)
     q0 = jnp.asarray(q0)
     if not jnp.issubdtype(q0.dtype, jnp.floating):
@@ -398,23 +474,28 @@ def _prepare(
         raise InputError(f"dt must be a finite time step > 0 (seconds), got {dt!r}")
     plant_obj, plant_params = split_plant_options(model, plant, dict(plant_options or {}))
     plant_params = {k: jnp.asarray(v, dtype) for k, v in plant_params.items()}
-    merged = validate_gains(ctrl, gains)
-    gain_batch = [jnp.shape(v) for v in merged.values()]
+    merged = _validate_gains(ctrls, gains)
+    gain_batch = {k: jnp.shape(v) for k, v in merged.items() if v is not None}
+    law_batch = () if law is None else law.shape
     try:
-        batch = jnp.broadcast_shapes(q0.shape[:-1], goal_batch, *gain_batch)
+        batch = jnp.broadcast_shapes(q0.shape[:-1], goal_batch, law_batch, *gain_batch.values())
     except ValueError as e:
+        extra = "" if law is None else f", controller_index {law_batch}"
         raise InputError(
-            f"batch shapes of q0 {q0.shape[:-1]}, goal {goal_batch} and gains "
-            f"{dict(zip(merged, gain_batch, strict=True))} do not broadcast"
+            f"batch shapes of q0 {q0.shape[:-1]}, goal {goal_batch}{extra} and gains "
+            f"{gain_batch} do not broadcast"
         ) from e
     size = int(np.prod(batch, dtype=np.int64))
     q0_flat = jnp.broadcast_to(q0, (*batch, n)).reshape(size, n)
     tail = goal.shape[-2:] if sequence else (8,)
     goal_flat = jnp.broadcast_to(goal, (*batch, *tail)).reshape(size, *tail)
-    flat_gains = _prepare_gains(ctrl, merged, dtype, batch)
-    bounded = "theta_mu" in flat_gains and "d_mu" in flat_gains
+    if law is not None:
+        law = jnp.broadcast_to(law, batch).reshape(size)
+    flat_gains = _flat_gains(ctrls, merged, law, dtype, batch)
+    # Bound violations are counted for the laws that read both bounds (the bounded laws).
+    bounded = tuple({"theta_mu", "d_mu"} <= set(c.gain_names) for c in ctrls)
     cfg = StepConfig(
-        controller=ctrl,
+        controllers=ctrls,
         plant=plant_obj,
         backend=backend,
         sequence=sequence,
@@ -438,7 +519,7 @@ def _prepare(
                     f"plant option {k!r} of shape {v.shape} does not broadcast against the batch "
                     f"shape {batch}"
                 ) from e
-    args = (flat_gains, q0_flat, goal_flat, scalars, plant_params)
+    args = (flat_gains, q0_flat, goal_flat, scalars, plant_params, law)
     return _Prepared(static, args, batch, size, n, dtype)
 
 
@@ -455,7 +536,7 @@ def _execute(model, prep: _Prepared):
 
 def rollout(
     model,
-    controller: str | Controller,
+    controller: str | Controller | Sequence[str | Controller],
     gains: Mapping[str, ArrayLike] | None,
     q0: Float[ArrayLike, "*b n"],
     goal: Float[ArrayLike, "*b 8"] | Float[ArrayLike, "*b K 8"],
@@ -473,15 +554,20 @@ def rollout(
     fusion_boundaries: bool = True,
     normalize_goal: bool = False,
     solve: Solve | Mapping[str, Any] | None = None,
+    controller_index: ArrayLike | None = None,
 ) -> Rollout:
     """Run a batch of closed-loop pose-to-pose trials and return their metrics (and recordings).
 
     Args:
         model: the kinematic chain (``dqjax.kinematics.panda()`` or ``chain_from_mujoco``).
         controller: a registered name (``"proportional"``, ``"bounded"``, ``"bounded_ratio"``,
-            ``"sjoberg"``, ``"cosine"``, ``"decoupled"``) or a ``Controller``.
+            ``"sjoberg"``, ``"cosine"``, ``"decoupled"``) or a ``Controller``; or a sequence of
+            them, with ``controller_index`` saying which one each trial runs: one compiled
+            program for all of them (``dqjax.loop.step``, "Several laws in one program").
         gains: dict of gains (missing ones take the controller's defaults); each value a scalar or
             an array broadcasting against the batch shape. Changing values never recompiles.
+            With several controllers: any gain that one of them reads; a row's law ignores the
+            others, and a gain not given takes each row's own controller's default.
         q0: start joint angles ``(..., n)`` (rad); its dtype (float32/float64) is the run's dtype.
         goal: the goal flange pose, a unit dual quaternion ``(..., 8)``, or a goal sequence
             ``(..., K, 8)`` (it has more axes than ``q0``) visited in order, switching when the
@@ -510,6 +596,9 @@ def rollout(
             of its fields); default ``Solve()``: every law's twist in flange coordinates
             ``(ω, ṗ)`` solved with ``J_g``, variable damping (zero unless ``σ_min(J) < ε``).
             ``dqjax.kinematics.solve.PAPER_SOLVE`` is the paper's (``J_s``, constant ``z``).
+        controller_index: with several controllers, the index (into ``controller``) of each
+            trial's law, integers broadcasting against the batch shape; traced (new values never
+            recompile). ``bound_violations`` counts only for rows of bounded laws.
 
     Returns:
         A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array.
@@ -540,6 +629,7 @@ def rollout(
         fusion_boundaries=fusion_boundaries,
         normalize_goal=normalize_goal,
         solve=solve,
+        controller_index=controller_index,
     )
     out, records, _ = _execute(model, prep)
     batch, n, dtype = prep.batch, prep.n, prep.dtype
@@ -560,8 +650,8 @@ def rollout(
     )
 
 
-def _objective_core(chain, gains, q0, goal, scalars, plant_params, static: _Static):
-    metrics, _, terms = _core(chain, gains, q0, goal, scalars, plant_params, static=static)
+def _objective_core(chain, *args, static: _Static):
+    metrics, _, terms = _core(chain, *args, static=static)
     return metrics, terms
 
 

@@ -6,7 +6,8 @@ One call is iteration ``k`` of a trial batch (time ``t_k = k dt``)::
 
     pose, J_s = kinematics(q_k)                       # flange pose (8) and spatial Jacobian (6×n)
     goal_k    = goals[index]                          # goal sequences: advance when close enough
-    ξ         = law(gains, pose, goal_k)              # (ω, v_O) for "spatial" laws, (ω, ṗ) else
+    ξ         = law_r(gains, pose, goal_k)            # row r's law (an index into the static laws)
+                                                     # (ω, v_O) for "spatial" laws, (ω, ṗ) else
     ξ, J      = (ω, ṗ), J_g = [[I, 0], [−[p]×, I]] J_s   # solve frame "flange" (default), or
                 (ω, v_O), J_s                            # "spatial" (math.md §6)
     q̇_cmd     = Jᵀ (J Jᵀ + λ² I)⁻¹ ξ                 # λ² = 0 unless σ_min(J) < ε ("variable"),
@@ -23,7 +24,16 @@ its whole carry is frozen at the last good step (an element-wise ``where``; noth
 the batch, so a bad trial cannot change another trial's numbers).
 
 Everything that changes the traced program is in the static :class:`StepConfig`; every number
-that does not (gains, dt, tolerances, damping, the lag's τ) is in the traced :class:`StepParams`.
+that does not (gains, dt, tolerances, damping, the lag's τ, and which law a row runs) is in the
+traced :class:`StepParams`.
+
+Several laws in one program. ``StepConfig.controllers`` may hold several laws; then
+``StepParams.law`` says per row which one it runs, and the gains hold the union of their names.
+Every law is evaluated for every row, its twist converted to both frames (``(ω, v_O)`` and
+``(ω, ṗ)``), and each row keeps its own law's (an element-wise select): the kinematics, the
+solve, the plant and the metrics — the expensive part of the step — run once, so one compiled
+program serves a whole sweep of controllers × gains (``docs/evaluator.md``). A row's numbers are
+those of its law run alone (the same operations; tested to float rounding).
 """
 
 from __future__ import annotations
@@ -56,6 +66,8 @@ __all__ = [
     "step",
     "kinematics",
     "twist_to_joint_velocity",
+    "law_twist",
+    "solve_twist",
     "MAX_ANGLE",
     "MAX_RATE",
 ]
@@ -70,11 +82,12 @@ class StepConfig(NamedTuple):
     """What decides the compiled step (hashable: a static argument of ``jit``).
 
     Attributes:
-        controller: the twist law.
+        controllers: the twist laws (one, or several selected per row by ``StepParams.law``).
         plant: the plant (compared by name, options and chain, so equal plants share programs).
         backend: kinematics backend, ``"dq"`` or ``"mjx"``.
         sequence: goals are sequences ``(B, K, 8)`` visited in order.
-        bounded: count violations of the bounds ``theta_mu``, ``d_mu`` (gains of bounded laws).
+        bounded: per law, count violations of the bounds ``theta_mu``, ``d_mu`` (the laws that
+            read both); rows of the other laws count none.
         objective: accumulate the smooth terms of the tuning objective (``None``: do not).
         differentiable: the configuration for gradients: kinematics as a loop over joints (a
             smaller program) and no CPU fusion boundaries (they lengthen the gradient's compile).
@@ -84,11 +97,11 @@ class StepConfig(NamedTuple):
         damping_scheme: ``"variable"`` (``λ²`` from the σ_min estimate) or ``"constant"`` (``z``).
     """
 
-    controller: Controller
+    controllers: tuple[Controller, ...]
     plant: Plant
     backend: str = "dq"
     sequence: bool = False
-    bounded: bool = False
+    bounded: tuple[bool, ...] = (False,)
     objective: Objective | None = None
     differentiable: bool = False
     boundaries: bool = True
@@ -101,7 +114,11 @@ class StepConfig(NamedTuple):
 
 
 class StepParams(NamedTuple):
-    """The traced numbers of the step (scalars, or ``(B,)`` per trial for gains and plant)."""
+    """The traced numbers of the step (scalars, or ``(B,)`` per trial for gains and plant).
+
+    ``law`` is the ``(B,)`` int32 index of each row's law in ``StepConfig.controllers`` (``None``
+    with a single law); ``gains`` then holds every gain any of the laws reads (a row's law
+    ignores the others)."""
 
     gains: dict[str, Array]
     plant: dict[str, Array]
@@ -112,6 +129,7 @@ class StepParams(NamedTuple):
     goal_tol: Array
     epsilon: Array | float = defaults.EPSILON
     lambda2_max: Array | float = defaults.LAMBDA2_MAX
+    law: Array | None = None
 
 
 class Carry(NamedTuple):
@@ -143,6 +161,72 @@ def kinematics(chain, q: tuple, cfg: StepConfig) -> tuple[tuple, list]:
     return unstack(pose), cols
 
 
+def _both_frames(xi: tuple, frame: str, p: tuple) -> tuple[tuple, tuple, tuple]:
+    """``(ω, v_O, ṗ)`` of a law's twist ``xi`` given in ``frame`` (``ṗ = v_O + ω × p``, math.md
+    §6): ``"spatial"`` (``xi = (ω, v_O)``) or ``"geometric"`` (``xi = (ω, ṗ)``)."""
+    omega = xi[:3]
+    if frame == "geometric":
+        v_flange = xi[3:]
+        v_origin = tuple(a - b for a, b in zip(v_flange, cross_c(omega, p), strict=True))
+    else:
+        v_origin = xi[3:]
+        v_flange = tuple(a + b for a, b in zip(v_origin, cross_c(omega, p), strict=True))
+    return omega, v_origin, v_flange
+
+
+def law_twist(
+    controllers: tuple[Controller, ...], gains, law, pose: tuple, goal: tuple, p: tuple
+) -> tuple[tuple, tuple, tuple]:
+    """The command ``(ω, v_O, ṗ)`` of each row's law (``law``: the row's index into
+    ``controllers``; ignored for a single law), with ``p`` the flange position.
+
+    With several laws every law runs on every row and each row selects its own (element-wise):
+    the laws are cheap next to the kinematics and the solve, which then run once for all rows.
+    Each law's twist is converted to both frames before the selection, so laws of either
+    ``Controller.jacobian`` mix in one batch. The laws' shared subexpressions (the error screw)
+    are one computation for XLA."""
+    if len(controllers) == 1:
+        c = controllers[0]
+        return _both_frames(materialize(c.law_components(gains, pose, goal)), c.jacobian, p)
+    parts = [_both_frames(c.law_components(gains, pose, goal), c.jacobian, p) for c in controllers]
+    flat = [jax.tree.leaves(part) for part in parts]
+    chosen = list(flat[0])
+    for i in range(1, len(controllers)):
+        here = law == i
+        chosen = [jnp.where(here, x, y) for x, y in zip(flat[i], chosen, strict=True)]
+    chosen = materialize(chosen)
+    return tuple(chosen[:3]), tuple(chosen[3:6]), tuple(chosen[6:])
+
+
+def solve_twist(
+    cols: list,
+    p: tuple,
+    omega: tuple,
+    v_origin: tuple,
+    v_flange: tuple,
+    damping,
+    *,
+    solve_frame: str = "flange",
+    scheme: str = "variable",
+    epsilon=defaults.EPSILON,
+    lambda2_max=defaults.LAMBDA2_MAX,
+) -> Array:
+    """Joint velocities ``(n, B)`` realising the twist ``(ω, v_O)`` ≡ ``(ω, ṗ)``: solved as
+    ``(ω, ṗ)`` with ``J_g`` (``solve_frame="flange"``, the default) or as ``(ω, v_O)`` with
+    ``J_s`` (``"spatial"``), with the damping ``scheme`` (``"variable"``: ``λ²`` from ``epsilon``
+    and ``lambda2_max``; ``"constant"``: ``λ² = damping``;
+    ``dqjax.kinematics.solve.robust_solve_components``)."""
+    if solve_frame == "flange":
+        cols = materialize([spatial_to_geometric_c(c, p) for c in cols])
+        rhs = (*omega, *v_flange)
+    elif solve_frame == "spatial":
+        rhs = (*omega, *v_origin)
+    else:
+        raise ValueError(f"solve_frame must be 'flange' or 'spatial', got {solve_frame!r}")
+    q_dot, _ = robust_solve_components(cols, rhs, scheme, damping, epsilon, lambda2_max)
+    return jnp.stack(q_dot)
+
+
 def twist_to_joint_velocity(
     cols: list,
     p: tuple,
@@ -158,28 +242,15 @@ def twist_to_joint_velocity(
     """Joint velocities ``(n, B)`` that realise the twist ``xi`` of a law (rows as in ``frame``).
 
     ``frame`` is the law's output: ``"spatial"`` (``xi = (ω, v_O)``) or ``"geometric"``
-    (``xi = (ω, ṗ)``). The twist is converted (``ṗ = v_O + ω × p``, math.md §6) to the solve's
-    frame, ``solve_frame="flange"`` (``(ω, ṗ)`` with ``J_g``, the default) or ``"spatial"``
-    (``(ω, v_O)`` with ``J_s``), and solved with the damping ``scheme`` (``"variable"``: ``λ²`` from
-    ``epsilon`` and ``lambda2_max``; ``"constant"``: ``λ² = damping``;
-    ``dqjax.kinematics.solve.robust_solve_components``). Returns ``(q̇, v_O, ṗ)``.
+    (``xi = (ω, ṗ)``); the twist is converted (``ṗ = v_O + ω × p``, math.md §6) and solved by
+    :func:`solve_twist`. Returns ``(q̇, v_O, ṗ)``.
     """
-    omega = xi[:3]
-    if frame == "geometric":
-        v_flange = xi[3:]
-        v_origin = tuple(a - b for a, b in zip(v_flange, cross_c(omega, p), strict=True))
-    else:
-        v_origin = xi[3:]
-        v_flange = tuple(a + b for a, b in zip(v_origin, cross_c(omega, p), strict=True))
-    if solve_frame == "flange":
-        cols = materialize([spatial_to_geometric_c(c, p) for c in cols])
-        rhs = (*omega, *v_flange)
-    elif solve_frame == "spatial":
-        rhs = (*omega, *v_origin)
-    else:
-        raise ValueError(f"solve_frame must be 'flange' or 'spatial', got {solve_frame!r}")
-    q_dot, _ = robust_solve_components(cols, rhs, scheme, damping, epsilon, lambda2_max)
-    return jnp.stack(q_dot), v_origin, v_flange
+    omega, v_origin, v_flange = _both_frames(xi, frame, p)
+    q_dot = solve_twist(
+        cols, p, omega, v_origin, v_flange, damping, solve_frame=solve_frame, scheme=scheme,
+        epsilon=epsilon, lambda2_max=lambda2_max,
+    )  # fmt: skip
+    return q_dot, v_origin, v_flange
 
 
 def _flag(info: Any, name: str, like: Array) -> Array:
@@ -216,13 +287,19 @@ def init_carry(
 
 
 def _bounds(cfg: StepConfig, params: StepParams, dtype):
-    """Bounds of the violation count, with a rounding margin (``None`` if not counted)."""
-    if not cfg.bounded:
+    """Bounds of the violation count, with a rounding margin (``None`` if no law counts them).
+
+    With several laws, rows whose law has no bounds get an infinite bound (they count none)."""
+    if not any(cfg.bounded):
         return None
     eps = 64 * float(np.finfo(np.dtype(dtype)).eps)
-    return tuple(
+    bounds = tuple(
         jnp.asarray(params.gains[name], dtype) * (1 + eps) + eps for name in ("theta_mu", "d_mu")
     )
+    if all(cfg.bounded):
+        return bounds
+    counts = jnp.asarray(np.asarray(cfg.bounded))[params.law]
+    return tuple(jnp.where(counts, b, jnp.inf) for b in bounds)
 
 
 def step(
@@ -266,15 +343,18 @@ def step(
         goal_k = unstack(jnp.take_along_axis(goal, index[:, None, None], axis=1)[:, 0, :])
     else:
         goal_k = goal_final
-    with jax.named_scope("law"):
-        xi = materialize(cfg.controller.law_components(params.gains, pose, goal_k))
     p = dq.translation_c(pose)
+    with jax.named_scope("law"):
+        omega, v_origin, v_flange = law_twist(
+            cfg.controllers, params.gains, params.law, pose, goal_k, p
+        )
     with jax.named_scope("solve"):
-        q_dot_cmd, v_origin, v_flange = twist_to_joint_velocity(
+        q_dot_cmd = solve_twist(
             cols,
             p,
-            xi,
-            cfg.controller.jacobian,
+            omega,
+            v_origin,
+            v_flange,
             params.damping,
             solve_frame=cfg.solve_frame,
             scheme=cfg.damping_scheme,
@@ -288,7 +368,7 @@ def step(
         new_acc, err, finite = A.sample(acc, pose, goal_final, refs, t_k, tol, cfg.objective)
     with jax.named_scope("command_metrics"):
         cmd = A.Command(
-            omega=xi[:3],
+            omega=omega,
             v_origin=v_origin,
             v_flange=v_flange,
             q=q,
@@ -312,7 +392,8 @@ def step(
             cfg.objective,
         )
     with jax.named_scope("checks"):
-        ok = finite & functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in xi])
+        twist = (*omega, *v_origin)
+        ok = finite & functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in twist])
         ok_cmd = (
             jnp.all(jnp.isfinite(q_dot_cmd), axis=0)
             & jnp.all(jnp.abs(q_dot_cmd) <= MAX_RATE, axis=0)
