@@ -439,3 +439,24 @@ def _atan2_q1_jvp(primals, tangents):
     r2 = x * x + y * y
     scale = jnp.where(r2 > 0, 1.0 / jnp.where(r2 > 0, r2, 1.0), 0.0)
     return atan2_q1(y, x), (x * dy - y * dx) * scale
+
+
+def in_blocks(fn, block: int, *arrays):
+    """``fn(*arrays)`` computed on blocks of ``block`` rows (leading axis), the last one padded
+    by repeating its last row, and the results cut back and joined as numpy arrays (a pytree
+    like ``fn``'s output).
+
+    For functions whose rows are independent (a trial's numbers never depend on the others):
+    every call then has one shape, so a jitted ``fn`` compiles once however many rows a caller
+    has (a sweep's last, shorter chunk; a sampler's varying number of retries)."""
+    arrays = [np.asarray(a) for a in arrays]
+    rows = arrays[0].shape[0]
+    if rows == 0:
+        raise InputError("in_blocks: no rows")
+    parts = []
+    for start in range(0, rows, block):
+        idx = np.minimum(np.arange(start, start + block), rows - 1)
+        out = fn(*(a[idx] for a in arrays))
+        keep = min(block, rows - start)
+        parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)

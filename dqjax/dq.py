@@ -52,6 +52,7 @@ __all__ = [
     "norm",
     "normalize",
     "is_unit",
+    "unit_tolerance",
     "check_unit",
     "from_translation_rotation",
     "translation",
@@ -181,6 +182,11 @@ def normalize(q: Float[ArrayLike, "*b 8"]) -> Float[Array, "*b 8"]:
     The real part is scaled to unit length and the dual part's component along it removed.
     """
     return dual.normalize(check_last_dim(q, 8, "q"))
+
+
+def unit_tolerance(dtype) -> float:
+    """The default tolerance of :func:`is_unit` for ``dtype`` (``eps^(2/3)``)."""
+    return _default_atol(dtype)
 
 
 def _default_atol(dtype) -> float:

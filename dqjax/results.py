@@ -18,6 +18,7 @@ of a group — invalid (unreachable) and diverged trials are failures, counted i
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import math
 import statistics
@@ -32,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from dqjax import defaults, dq
+from dqjax._numerics import in_blocks
 from dqjax.controllers import CONTROLLERS, Controller, gain_table, get_controller
 from dqjax.errors import InputError, InputTypeError
 from dqjax.loop import metric_names, rollout, split_plant_options
@@ -249,33 +251,44 @@ def _plant_columns(model, name: str, options: Mapping[str, Any]) -> dict[str, An
 # ----------------------------------------------------------------------------- evaluation
 
 
-def _descriptors(model, trials, dtype) -> dict[str, np.ndarray]:
-    from dqjax.kinematics import forward_kinematics
-
-    q0 = jnp.asarray(trials.q0, dtype)
-    goal = jnp.asarray(trials.goal, dtype)
+def _descriptors(model, trials, dtype, block: int | None = None) -> dict[str, np.ndarray]:
+    """The per-trial descriptor columns. The geometry (initial error screw, distance, axis
+    distance, pitch, bulge) is one jitted program run on blocks of ``block`` trials (default:
+    all at once; ``dqjax._numerics.in_blocks``), so a sweep's chunks share one compilation."""
+    q0 = np.asarray(trials.q0, dtype)
+    goal = np.asarray(trials.goal, dtype)
     goal_final = goal[..., -1, :] if goal.ndim == 3 else goal
-    pose0 = forward_kinematics(model, q0)
-    sp = dq.screw_parameters(dq.error(goal_final, pose0))
-    dist = jnp.linalg.norm(dq.translation(goal_final) - dq.translation(pose0), axis=-1)
     n = q0.shape[0]
+    geometry = in_blocks(functools.partial(_trial_geometry, model), block or n, q0, goal_final)
     cols: dict[str, np.ndarray] = {
         "kind": np.full(n, str(getattr(trials, "kind", ""))),
         "valid": np.asarray(getattr(trials, "valid", np.ones(n, bool)), bool),
         "reason": np.asarray(getattr(trials, "reason", np.zeros(n, np.int32)), np.int32),
     }
-    q0_np = np.asarray(q0)
-    for i in range(q0_np.shape[-1]):
-        cols[f"q0_{i + 1}"] = q0_np[:, i]
-    cols["theta_0"] = np.asarray(sp.theta)
-    cols["d_0"] = np.asarray(sp.d)
-    cols["dist_0"] = np.asarray(dist)
-    cols.update({k: np.asarray(v) for k, v in _screw_descriptors(pose0, goal_final, sp).items()})
+    for i in range(q0.shape[-1]):
+        cols[f"q0_{i + 1}"] = q0[:, i]
+    cols.update({k: geometry[k] for k in DESCRIPTOR_GEOMETRY})
     for k, v in dict(getattr(trials, "info", {}) or {}).items():
         v = np.asarray(v)
         if v.shape == (n,):
             cols[f"trial_{k}"] = v
     return cols
+
+
+DESCRIPTOR_GEOMETRY = ("theta_0", "d_0", "dist_0", "axis_distance", "pitch", "screw_bulge")
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _trial_geometry(model, q0, goal_final) -> dict:
+    """The initial error screw ``q̂_d ∘ q̂_0*`` of the trials and its geometry
+    (:func:`_screw_descriptors`)."""
+    from dqjax.kinematics import forward_kinematics  # noqa: PLC0415
+
+    pose0 = forward_kinematics(model, q0)
+    sp = dq.screw_parameters(dq.error(goal_final, pose0))
+    dist = jnp.linalg.norm(dq.translation(goal_final) - dq.translation(pose0), axis=-1)
+    return {"theta_0": sp.theta, "d_0": sp.d, "dist_0": dist,
+            **_screw_descriptors(pose0, goal_final, sp)}  # fmt: skip
 
 
 BULGE_SAMPLES = 64
@@ -320,7 +333,7 @@ def _per_bulge(table: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
-def failure_causes(model, table: pd.DataFrame) -> pd.DataFrame:
+def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.DataFrame:
     """Add ``sigma_min_final``, ``limit_margin_final`` and ``failure`` to a table, decided from
     recorded facts of each trial, in this order (the first that applies):
 
@@ -333,15 +346,21 @@ def failure_causes(model, table: pd.DataFrame) -> pd.DataFrame:
        ``sigma_min_final`` is below :data:`SINGULAR_SIGMA` (e.g. the Panda's stretched elbow,
        q4 ≈ −0.47 rad with its offsets, σ_min ≈ 1e-3);
     6. ``timeout``: none of these: it was still on its way at the horizon.
+
+    The Jacobians are computed in blocks of ``block`` rows (default: all at once), so that the
+    chunks of a sweep share one compiled program.
     """
     from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
 
     n = int(model.n_joints)
     q = table[[f"final_q_{i + 1}" for i in range(n)]].to_numpy(float)
     finite = np.all(np.isfinite(q), axis=-1)  # a diverged trial may have none
-    q_safe = np.where(finite[:, None], q, 0.0)
-    J = np.asarray(geometric_jacobian(model, jnp.asarray(q_safe, jnp.result_type(float))), float)
-    sigma = np.linalg.svd(J, compute_uv=False)[..., -1] if len(q) else np.zeros(0)
+    q_safe = np.where(finite[:, None], q, 0.0).astype(jnp.result_type(float))
+    if len(q):
+        J = in_blocks(lambda x: geometric_jacobian(model, x), block or len(q), q_safe)
+        sigma = np.linalg.svd(np.asarray(J, float), compute_uv=False)[..., -1]
+    else:
+        sigma = np.zeros(0)
     lower, upper = np.asarray(model.lower, float), np.asarray(model.upper, float)
     margin = np.min(np.minimum(q_safe - lower, upper - q_safe), axis=-1) if len(q) else np.zeros(0)
     sigma, margin = np.where(finite, sigma, np.nan), np.where(finite, margin, np.nan)
@@ -451,19 +470,12 @@ def _run_chunks(
         idx = np.arange(a, a + size)
         idx = np.where(idx < b, idx, b - 1)  # pad the last batch with its last row: no recompile
         rows = trial_rows[idx]
-        to = (
-            (lambda v: np.asarray(v, dtype))
-            if pool is not None
-            else (lambda v: jnp.asarray(v, dtype))
-        )
         batch = (
-            {k: to(v[idx]) for k, v in per_row["gains"].items()},
+            {k: np.asarray(v[idx], dtype) for k, v in per_row["gains"].items()},
             per_row["law"][idx],
-            {k: to(v[idx]) for k, v in per_row["plant"].items()},
+            {k: np.asarray(v[idx], dtype) for k, v in per_row["plant"].items()},
         )
-        if pool is not None:  # numpy travels to the worker; the model is already there
-            return (laws, batch, np.asarray(q0[rows]), np.asarray(goal[rows]), run_kwargs)
-        return (laws, batch, q0[rows], goal[rows], run_kwargs)
+        return (laws, batch, q0[rows], goal[rows], run_kwargs)  # numpy, gathered on the host
 
     done: dict[int, dict[str, np.ndarray]] = {}
     if pool is None:
@@ -588,10 +600,11 @@ def evaluate(
 
     solve = as_solve(solve)
     trials = _as_trials(model, trials, 0 if seed is None else seed)
-    q0 = jnp.asarray(trials.q0)
-    if not jnp.issubdtype(q0.dtype, jnp.floating):
+    # numpy on the host: batches are gathered from it without a program per batch shape
+    q0 = np.asarray(trials.q0)
+    if not np.issubdtype(q0.dtype, np.floating):
         q0 = q0.astype(jnp.result_type(float))
-    goal = jnp.asarray(trials.goal, q0.dtype)
+    goal = np.asarray(trials.goal, q0.dtype)
     n = q0.shape[0]
     pairs = _settings_list(controllers, gains, settings)
     plants_ = _plant_specs(plant, plant_options)
@@ -599,7 +612,11 @@ def evaluate(
     plant_names: list[str] = []
     for pc in plant_cols:
         plant_names += [k for k in pc if k not in plant_names]
-    desc = _descriptors(model, trials, q0.dtype)
+    # With ``pad`` every program of the evaluation runs on one shape: rollouts on ``chunk_size``
+    # rows, the trial descriptors on the trials those rows hold, the failure causes' Jacobians on
+    # ``chunk_size`` table rows (a sweep's chunks, its last one included, then compile once).
+    trial_block = max(1, int(chunk_size) // (len(pairs) * len(plants_))) if pad else None
+    desc = _descriptors(model, trials, q0.dtype, trial_block)
     seed_value = -1 if seed is None else int(seed)
     pool = _worker_pool(workers, model, q0.dtype)
     # One compiled program per plant structure: every controller, gain setting and plant
@@ -665,7 +682,7 @@ def evaluate(
             cols.update(metrics_of[j, i])
             frames.append(pd.DataFrame(cols))
     table = _per_bulge(pd.concat(frames, ignore_index=True))
-    table = _nan_free(failure_causes(model, table))
+    table = _nan_free(failure_causes(model, table, int(chunk_size) if pad else None))
     return Results(table=table, summary=summarize(table, by=by) if summary else None)
 
 

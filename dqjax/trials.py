@@ -46,7 +46,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Float
 
 from dqjax import defaults, dq, quat
-from dqjax._numerics import cross, safe_norm
+from dqjax._numerics import cross, in_blocks, safe_norm
 from dqjax.errors import InputError
 
 __all__ = [
@@ -375,21 +375,15 @@ def ik_block(m: int) -> int:
 
 
 def _ik_blocks(chain, seeds, goal, iterations, tol, sphere, block):
-    """IK from each row's seed ``(M, n)`` to its goal ``(M, 8)`` in blocks of ``block`` rows (the
-    last one padded with its last row): :func:`_ik_rows`'s arrays in numpy.
+    """IK from each row's seed ``(M, n)`` to its goal ``(M, 8)`` in blocks of ``block`` rows
+    (``dqjax._numerics.in_blocks``): :func:`_ik_rows`'s arrays in numpy. A row's result does not
+    depend on the others (a converged seed stops moving; the loop ends when every row has, or
+    after ``iterations``), so blocking changes nothing but the shape."""
 
-    A row's result does not depend on the others (a converged seed stops moving; the loop ends
-    when every row has, or after ``iterations``), so blocking changes nothing but the shape."""
-    seeds, goal = np.asarray(seeds), np.asarray(goal)
-    rows = seeds.shape[0]
-    parts = []
-    for a in range(0, rows, block):
-        idx = np.minimum(np.arange(a, a + block), rows - 1)
-        out = _ik_rows(
-            chain, jnp.asarray(seeds[idx]), jnp.asarray(goal[idx]), iterations, *tol, *sphere
-        )
-        parts.append([np.asarray(x)[: min(block, rows - a)] for x in out])
-    return tuple(np.concatenate(c) for c in zip(*parts, strict=True))
+    def run(s, g):
+        return _ik_rows(chain, jnp.asarray(s), jnp.asarray(g), iterations, *tol, *sphere)
+
+    return in_blocks(run, block, seeds, goal)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
@@ -556,10 +550,11 @@ def screw_goals(
         have += int(np.sum(np.asarray(res.valid)))
         if have >= n:
             break
-    cols = [jnp.concatenate(c, axis=0) for c in zip(*parts, strict=True)]
+    # in numpy: host-side bookkeeping, not programs to compile for each sweep's sizes
+    cols = [np.concatenate([np.asarray(x) for x in c], axis=0) for c in zip(*parts, strict=True)]
     if reachability == "reject":
         # stable: valid rows first, in the order drawn; then the (flagged) rest
-        order = jnp.argsort((~cols[2]).astype(jnp.int32), stable=True)[:n]
+        order = np.argsort((~cols[2]).astype(np.int32), kind="stable")[:n]
         cols = [c[order] for c in cols]
         if have < n:
             warnings.warn(
@@ -567,6 +562,7 @@ def screw_goals(
                 f"remaining rows are flagged valid=False",
                 stacklevel=2,
             )
+    cols = [jnp.asarray(c) for c in cols]
     q0, goal, valid, reason, q_goal, pos, rot, from_start, angle, d = cols
     return Trials(
         q0=q0,

@@ -373,19 +373,22 @@ def _concrete(x) -> np.ndarray | None:
 def _check_unit_goals(goal) -> None:
     """A finite goal must be a unit dual quaternion (to ``dq.is_unit``'s dtype-aware tolerance):
     anything else is not a pose, and the loop would silently report errors of metres. Non-finite
-    goals are let through (the trial is flagged ``diverged``); traced goals cannot be inspected."""
-    if _concrete(goal) is None:
+    goals are let through (the trial is flagged ``diverged``); traced goals cannot be inspected.
+    Checked in numpy (host-side: no program to compile per batch shape)."""
+    g = _concrete(goal)
+    if g is None:
         return
-    finite = jnp.all(jnp.isfinite(goal), axis=-1)
-    bad = np.asarray(finite & ~dq.is_unit(goal))
+    atol = dq.unit_tolerance(g.dtype)
+    r, s = g[..., :4], g[..., 4:]
+    r2, rs = np.sum(r * r, axis=-1), np.sum(r * s, axis=-1)
+    finite = np.all(np.isfinite(g), axis=-1)
+    bad = finite & ~((np.abs(r2 - 1.0) <= atol) & (np.abs(rs) <= atol))
     if bad.any():
         first = tuple(int(i) for i in np.argwhere(bad)[0])
-        g = np.asarray(goal[first])
-        r2, rs = float(g[:4] @ g[:4]), float(g[:4] @ g[4:])
         raise InputError(
             f"goal must hold unit dual quaternions (|r|^2 = 1, <r, s> = 0): {int(bad.sum())} of "
-            f"{bad.size} are not; the first, at index {first}, has |r|^2 = {r2:.6g}, "
-            f"<r, s> = {rs:.3g} (pass normalize_goal=True to normalise them)"
+            f"{bad.size} are not; the first, at index {first}, has |r|^2 = {float(r2[first]):.6g}, "
+            f"<r, s> = {float(rs[first]):.3g} (pass normalize_goal=True to normalise them)"
         )
 
 
