@@ -191,6 +191,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="worker processes on CPU, one pinned per core (0: one per core on CPU, none on GPU; "
         f"1: this process) ({d.workers})",
     )
+    a(
+        "--devices",
+        metavar="all|N",
+        help="local devices (GPUs, or CPU devices) each chunk's trials are sharded over "
+        f"({d.devices})",
+    )
+    a(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="several processes or hosts: the address of process 0 (jax.distributed); every "
+        "process takes its share of the chunks, process 0 merges",
+    )
+    a("--num-processes", type=int, metavar="P", help="several processes: how many")
+    a("--process-id", type=int, metavar="I", help="several processes: this one's index, 0…P-1")
+    a(
+        "--distributed",
+        action="store_true",
+        help="several processes, settings from the cluster (SLURM, Open MPI, ...: "
+        "jax.distributed.initialize finds them)",
+    )
     a("--out", metavar="DIR", help=f"output folder ({d.out})")
     a("--resume", action="store_true", help="continue the sweep in --out (same config)")
     a("--overwrite", action="store_true", help="replace a sweep already in --out")
@@ -279,6 +299,7 @@ def _sweep_config(args) -> _config.SweepConfig:
         "device": args.device,
         "chunk_size": args.chunk_size,
         "workers": args.workers,
+        "devices": args.devices,
         "out": args.out,
     }
     gains = dict(values.get("gains") or {})
@@ -296,6 +317,34 @@ def _sweep_config(args) -> _config.SweepConfig:
     return _config.from_mapping(values)
 
 
+def start_distributed(args) -> bool:
+    """``jax.distributed.initialize`` for a sweep of several processes (``--coordinator``,
+    ``--num-processes``, ``--process-id``; what is not given, JAX reads from the cluster's
+    variables: SLURM, Open MPI, ...; ``--distributed`` alone reads everything from there).
+    Must run before JAX starts its backends. Returns whether it ran."""
+    given = (args.coordinator, args.num_processes, args.process_id)
+    if not args.distributed and all(v is None for v in given):
+        return False
+    if args.num_processes is not None and args.num_processes < 1:
+        raise ConfigError(f"--num-processes: expected a positive number, got {args.num_processes}")
+    if args.process_id is not None and not (
+        0 <= args.process_id < (args.num_processes or args.process_id + 1)
+    ):
+        raise ConfigError(f"--process-id: expected 0 <= I < --num-processes, got {args.process_id}")
+    import jax
+
+    try:
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+    except (ValueError, RuntimeError) as exc:
+        msg = " ".join(str(exc).split())[:300]
+        raise ConfigError(f"--coordinator: jax.distributed.initialize failed: {msg}") from None
+    return True
+
+
 def _cmd_sweep(args) -> int:
     from dqjax import sweep
 
@@ -307,6 +356,7 @@ def _cmd_sweep(args) -> int:
     estimate = _config.check_memory(cfg)
     sweep.robot_chain(cfg)  # a bad robot or site, before anything is written
     sweep.ensure_writable(cfg.out)  # every input is valid: the folder may be made
+    start_distributed(args)  # before JAX starts its backends (jax_context does)
     with jax_context(cfg.device, cfg.dtype):
         return _run_sweep(args, cfg, estimate)
 
@@ -332,6 +382,14 @@ def _run_sweep(args, cfg, estimate) -> int:
         figures=not args.no_figures,
         stop_after=args.stop_after_chunks,
     )
+    index, count = sweep.process_share()
+    if index != 0:
+        print(
+            f"dqjax sweep: process {index} of {count} wrote {len(result.files)} chunk(s) in "
+            f"{time.perf_counter() - t0:.1f} s; process 0 merges the table",
+            file=sys.stderr,
+        )
+        return 0 if result.complete else 3
     if not result.complete:
         return 3
     print(format_summary(result.summary))

@@ -124,6 +124,9 @@ class SweepConfig:
         workers: worker processes on CPU, each pinned to one core (``dqjax.parallel.CoreWorkers``);
             ``0`` (default) picks one per core on CPU and none (the calling process) on GPU.
             Does not change the numbers.
+        devices: the local devices each chunk's trials are sharded over: ``"all"`` (default)
+            or a number ``N`` (the first ``N``; ``dqjax.parallel.batch_devices``). Does not
+            change the numbers.
         out: output folder; does not change the numbers.
     """
 
@@ -158,6 +161,7 @@ class SweepConfig:
     chunk_size: int = 1000
     device: str = "auto"
     workers: int = 0
+    devices: str = "all"
     out: str = "runs/sweep"
 
     @property
@@ -172,7 +176,7 @@ class SweepConfig:
 
 FIELDS = tuple(f.name for f in dataclasses.fields(SweepConfig))
 # Settings that do not change the numbers: a resumed sweep may change them.
-NON_IDENTITY = ("device", "workers", "out")
+NON_IDENTITY = ("device", "workers", "devices", "out")
 
 
 def _number(value: Any, name: str, *, integer: bool = False) -> float | int:
@@ -260,6 +264,8 @@ def from_mapping(values: Mapping[str, Any], base: SweepConfig | None = None) -> 
             kw[key] = _range(value, key)
         elif key in ("trials", "seed", "chunk_size", "workers"):
             kw[key] = _number(value, key, integer=True)
+        elif key == "devices":
+            kw[key] = str(value).strip().lower()
         elif key in (
             "plant",
             "goal",
@@ -432,6 +438,8 @@ def validate(cfg: SweepConfig) -> None:
             raise ConfigError(f"{name}: expected {expected}, got {_show(getattr(cfg, name))}")
     if not str(cfg.out).strip():
         raise ConfigError("out: expected an output folder")
+    if cfg.devices != "all" and not (str(cfg.devices).isdigit() and int(cfg.devices) >= 1):
+        raise ConfigError(f"devices: expected 'all' or a positive number, got {cfg.devices!r}")
     steps = round(cfg.duration / cfg.dt)  # finite: both times are within TIME_RANGE
     if steps > MAX_STEPS:
         raise ConfigError(
@@ -614,7 +622,8 @@ def to_dict(cfg: SweepConfig) -> dict[str, Any]:
 
 
 def identity(cfg: SweepConfig) -> dict[str, Any]:
-    """The settings that decide the numbers (everything but device, workers and output folder)."""
+    """The settings that decide the numbers (everything but device, workers, devices and output
+    folder)."""
     d = to_dict(cfg)
     for key in NON_IDENTITY:
         d.pop(key)

@@ -34,10 +34,11 @@ __all__ = ["FolderLock", "LOCK_FILE", "read_holder"]
 LOCK_FILE = ".lock"
 
 
-def read_holder(folder: str | Path) -> dict[str, object]:
-    """The holder recorded in ``<folder>/.lock`` (``{}`` if none or unreadable)."""
+def read_holder(folder: str | Path, name: str = LOCK_FILE) -> dict[str, object]:
+    """The holder recorded in ``<folder>/.lock`` (or another lock file ``name``; ``{}`` if none
+    or unreadable)."""
     try:
-        text = (Path(folder) / LOCK_FILE).read_text()
+        text = (Path(folder) / name).read_text()
         holder = json.loads(text) if text.strip() else {}
     except (OSError, ValueError):
         return {}
@@ -60,9 +61,10 @@ class FolderLock:
             pid@host and the time it started), or the lock file cannot be created.
     """
 
-    def __init__(self, folder: str | Path, purpose: str = "sweep") -> None:
+    def __init__(self, folder: str | Path, purpose: str = "sweep", name: str = LOCK_FILE) -> None:
         self.folder = Path(folder)
-        self.path = self.folder / LOCK_FILE
+        self.path = self.folder / name
+        self.name = name
         self.purpose = purpose
         self._fd: int | None = None
 
@@ -87,7 +89,8 @@ class FolderLock:
                 raise ConfigError(f"cannot lock {str(self.path)!r}: {reason}") from None
             raise ConfigError(
                 f"output folder {str(self.folder)!r} is in use by another {self.purpose}: "
-                f"{_describe(read_holder(self.folder))}; wait for it to finish, or use another "
+                f"{_describe(read_holder(self.folder, self.name))}; wait for it to finish, or use "
+                "another "
                 "--out"
             ) from None
         # Ours now (a holder recorded in the file, if any, has died): record this process.

@@ -54,17 +54,17 @@ __all__ = [
 
 
 def use_cpu_cores(n: int | None = None, *, warn: bool = True) -> int:
-    """Make ``n`` CPU devices (default: ``$DQJAX_CPU_DEVICES``, else one per core,
-    ``os.cpu_count()``) so that rollouts on CPU use every core. Returns the number of CPU devices
-    in effect.
+    """Make ``n`` CPU devices (default: ``$DQJAX_CPU_DEVICES``, else one per core this process
+    may run on, its affinity mask) so that rollouts on CPU use every core. Returns the number of
+    CPU devices in effect.
 
     Must be called before JAX creates its backends (the first array or computation); later it
     changes nothing and (with ``warn``) warns if the count differs. It does not affect GPUs.
     """
     from jax._src import xla_bridge  # noqa: PLC0415  (no public query for "already started")
 
-    if n is None:
-        n = int(os.environ.get("DQJAX_CPU_DEVICES", 0)) or os.cpu_count() or 1
+    if n is None:  # the cores this process may run on (one, for a process pinned to a core)
+        n = int(os.environ.get("DQJAX_CPU_DEVICES", 0)) or len(available_cores())
     want = int(n)
     if want < 1:
         raise InputError(f"n must be a positive number of CPU devices, got {n!r}")
@@ -81,16 +81,45 @@ def use_cpu_cores(n: int | None = None, *, warn: bool = True) -> int:
     return want
 
 
-def batch_devices() -> list:
-    """The devices a batch is spread over: the local devices of the default backend."""
-    return jax.local_devices()
+def batch_devices(devices=None) -> list:
+    """The devices a batch is spread over (its trials sharded on a 1-D mesh of them).
+
+    ``devices``: ``None`` or ``"all"`` (every local device of the platform in use: the one of
+    ``jax.default_device`` when it is set, else JAX's default backend), a number ``N`` (the first
+    ``N`` of those) or a sequence of devices. Only local devices: in a run of several processes
+    (``jax.distributed``) each process shards its own trials over its own devices.
+
+    Raises:
+        InputError: a number outside ``1 …`` the local device count, or an unknown value.
+    """
+    if devices is not None and not isinstance(devices, (str, int, np.integer)):
+        found = list(devices)
+        if not found:
+            raise InputError("devices: expected at least one device")
+        return found
+    default = jax.config.jax_default_device
+    platform = getattr(default, "platform", default) if default is not None else None
+    local = jax.local_devices(backend=platform) if platform else jax.local_devices()
+    if devices is None or devices == "all":
+        return local
+    if isinstance(devices, str):
+        try:
+            devices = int(devices)
+        except ValueError:
+            raise InputError(f"devices: expected 'all' or a number, got {devices!r}") from None
+    if isinstance(devices, bool) or not 1 <= int(devices) <= len(local):
+        raise InputError(
+            f"devices: expected 'all' or a number from 1 to {len(local)} (the local "
+            f"{local[0].platform} devices), got {devices!r}"
+        )
+    return local[: int(devices)]
 
 
 def _is_trial_leaf(x, size: int) -> bool:
     return getattr(x, "ndim", 0) >= 1 and x.shape[0] == size
 
 
-def split_over_devices(fn, args: tuple, size: int, key=None):
+def split_over_devices(fn, args: tuple, size: int, key=None, devices=None):
     """``fn(*args)`` with the trials (leaves whose leading axis is ``size``) split over devices.
 
     ``fn`` must be element-wise over trials, return arrays whose leading axis is the batch, and be
@@ -101,13 +130,14 @@ def split_over_devices(fn, args: tuple, size: int, key=None):
     of :func:`batch_devices`, one shard per device, with the other leaves replicated; nothing is
     communicated between devices (the CPU fusion boundaries' random trip counts stay per device).
     A batch that does not divide by the device count is padded by repeating its last trial, and
-    the outputs are cut back to ``size``. (``key`` is accepted for compatibility and ignored.)
+    the outputs are cut back to ``size``. ``devices``: as for :func:`batch_devices` (default: every
+    local device). (``key`` is accepted for compatibility and ignored.)
 
     Returns ``None`` when there is nothing to split (one device, fewer trials than devices, or
     traced arguments inside someone else's ``jit``); the caller then runs ``fn`` itself.
     """
     del key
-    devices = batch_devices()
+    devices = batch_devices(devices)
     leaves = jax.tree.leaves(args)
     if len(devices) < 2 or size < len(devices) or any(isinstance(x, _Tracer) for x in leaves):
         return None
@@ -193,7 +223,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
     """Keep compiled XLA programs on disk (JAX's persistent compilation cache), so that a later
     process reuses them: the rollout's first call drops from ~4.5 s to ~1 s on the 2-core CPU.
 
-    Only programs that took at least a second to compile are stored (JAX's default threshold).
+    Every program is stored (``jax_persistent_cache_min_compile_time_secs = 0``; JAX's default
+    keeps only those that took a second to compile).
     The folder is :func:`compilation_cache_dir`'s: ``path``, else ``$DQJAX_CACHE_DIR``, else
     ``$XDG_CACHE_HOME/dqjax/xla`` (default ``~/.cache/dqjax/xla``), with a subfolder per CPU type
     and JAX version. ``DQJAX_CACHE_DIR=off`` turns it off. The ``dqjax`` command line calls this;
@@ -211,6 +242,10 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
         )
         return None
     jax.config.update("jax_compilation_cache_dir", folder)
+    # Every program, not only those that took a second (JAX's default): a sweep's few dozen
+    # small programs (the sampler's and the tables' bookkeeping) otherwise compile again in every
+    # process, seconds of a warm run.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
 
 
@@ -245,6 +280,7 @@ def _worker_main(index, core, tasks, results, x64, initializer, initargs, cache_
             jax.config.update("jax_enable_x64", True)
         if cache_dir:
             jax.config.update("jax_compilation_cache_dir", cache_dir)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         if initializer is not None:
             initializer(*initargs)
     except BaseException:  # noqa: BLE001  (reported to the parent, which raises)

@@ -555,6 +555,7 @@ def evaluate(
     trial_offset: int = 0,
     summary: bool = True,
     solve=None,
+    devices=None,
 ) -> Results:
     """Run ``trials`` for every controller × gain setting × plant and tabulate the metrics.
 
@@ -573,9 +574,10 @@ def evaluate(
         dt, steps, tolerance, damping, backend, goal_tolerance, solve: as for
             :func:`dqjax.rollout` (``plant`` default ``"panda"``, ``solve`` default the flange
             frame with variable damping).
-        chunk_size: rows (trial × setting) per compiled batch; the last batch is padded, so one
-            compilation per controller and plant serves the whole evaluation (gain values never
-            recompile).
+        chunk_size: rows (trial × setting × plant) per compiled batch; the last batch is padded.
+            Every controller, gain setting and plant parameter of one plant structure runs in
+            the same batches (per-row data of one program), so one compilation per plant
+            structure serves the whole evaluation.
         pad: pad every batch to exactly ``chunk_size`` rows, even when there are fewer (so that
             repeated calls with fewer trials, such as a sweep's last chunk, reuse the program).
         seed: recorded in the ``seed`` column (and used to draw the trials when ``trials`` is a
@@ -590,6 +592,9 @@ def evaluate(
             The numbers do not depend on it.
         trial_offset: added to the ``trial`` column (a sweep's chunk starting at that trial).
         summary: compute the summary (``False``: ``Results.summary`` is ``None``).
+        devices: the local devices each batch's trials are sharded over (``None``/``"all"``:
+            every local device; a number ``N``: the first ``N``; see :func:`dqjax.rollout`).
+            Speed only. Worker processes (``workers > 1``) use one device each.
 
     Returns:
         :class:`Results` ``(table, summary)``; the table's columns are :func:`table_columns`.
@@ -635,6 +640,8 @@ def evaluate(
         goal_tolerance=goal_tolerance,
         solve=solve,
     )
+    if pool is None:
+        run_kwargs["devices"] = devices
     with pool if pool is not None else contextlib.nullcontext():  # stops the workers
         for plant_obj, members, numbers in _plant_groups(model, plants_):
             keys = [(j, i) for j in members for i in range(len(pairs))]

@@ -188,8 +188,25 @@ def _write_complete(out: Path, n_chunks: int, n_rows: int, figures: bool) -> Pat
     return out / COMPLETE_FILE
 
 
-def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
-    """Check the folder against ``resume``/``overwrite`` and store the config (under the lock)."""
+def _prepare_out(
+    cfg: SweepConfig, resume: bool, overwrite: bool, share: tuple[int, int] = (0, 1)
+) -> Path:
+    """Check the folder against ``resume``/``overwrite`` and store the config (under the lock).
+
+    With several processes (``share = (index, count)``) every process checks the folder as it
+    found it, then process 0 alone writes (barriers around the write), so no process sees
+    another's config as a foreign sweep and none writes a chunk that an overwrite deletes."""
+    out = _check_out(cfg, resume, overwrite)
+    index, count = share
+    _barrier("dqjax-sweep-checked", count)
+    if index == 0:
+        _write_out(cfg, out, resume)
+    _barrier("dqjax-sweep-prepared", count)
+    return out
+
+
+def _check_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
+    """Refuse a folder that does not fit ``resume``/``overwrite`` (reads only)."""
     out = Path(cfg.out)
     stored = out / CONFIG_FILE
     chunks = out / CHUNK_DIR
@@ -227,6 +244,14 @@ def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
                 f"{COMPLETE_FILE} marker: interrupted or still being written); use --resume to "
                 "finish it, --overwrite to replace it, or another --out"
             )
+    return out
+
+
+def _write_out(cfg: SweepConfig, out: Path, resume: bool) -> None:
+    """Clear an overwritten sweep, store the resolved config (process 0 of a sweep)."""
+    stored = out / CONFIG_FILE
+    chunks = out / CHUNK_DIR
+    has_chunks = chunks.is_dir() and any(chunks.glob("chunk-*.parquet"))
     # From here on this run writes: the folder is not complete until it says so again.
     (out / COMPLETE_FILE).unlink(missing_ok=True)
     if not resume and (stored.is_file() or has_chunks):  # overwrite
@@ -242,7 +267,41 @@ def _prepare_out(cfg: SweepConfig, resume: bool, overwrite: bool) -> Path:
 
     resolved["dqjax_version"] = __version__
     _write_atomic_bytes(stored, (json.dumps(resolved, indent=2) + "\n").encode())
-    return out
+
+
+def process_share() -> tuple[int, int]:
+    """``(index, count)`` of this process among the processes of a sweep: JAX's own runtime
+    (``jax.distributed.initialize``; ``(0, 1)`` without it). Chunk ``i`` is computed by process
+    ``i mod count``; process 0 merges."""
+    import jax  # noqa: PLC0415
+
+    return int(jax.process_index()), int(jax.process_count())
+
+
+# A barrier of a sweep's processes waits for the slowest share: days, not a collective's timeout.
+BARRIER_TIMEOUT_MS = 7 * 24 * 3600 * 1000
+
+
+def _barrier(name: str, count: int) -> None:
+    """Wait until every process of the sweep arrives (nothing to do for one process): the
+    ``jax.distributed`` coordination service's barrier (no device computation, a timeout of
+    :data:`BARRIER_TIMEOUT_MS`), or, where that is not reachable, a collective over every device
+    (``multihost_utils.sync_global_devices``)."""
+    if count <= 1:
+        return
+    try:
+        from jax._src import distributed  # noqa: PLC0415
+
+        client = distributed.global_state.client
+        wait = client.wait_at_barrier
+    except (ImportError, AttributeError):
+        client = None
+    if client is None:
+        from jax.experimental import multihost_utils  # noqa: PLC0415
+
+        multihost_utils.sync_global_devices(name)
+        return
+    wait(name, BARRIER_TIMEOUT_MS)
 
 
 # --------------------------------------------------------------------------------------------
@@ -317,9 +376,16 @@ def run_sweep(
     if context_builder is None:
         robot_chain(cfg)  # a bad robot or site is an error before anything is written
     folder = ensure_writable(cfg.out)
-    with FolderLock(folder):
+    share = process_share()
+    if share[1] > 1 and requested > 1:
+        raise ConfigError("workers: a sweep of several processes runs its chunks in each of them")
+    # Process 0 holds the folder's lock (a plain sweep of the folder is refused), every other
+    # process a lock of its own share (a second run of the same share is refused).
+    lock = FolderLock(folder) if share[0] == 0 else FolderLock(folder, name=f".lock.{share[0]}")
+    with lock:
         return _run_locked(
             cfg,
+            share=share,
             resume=resume,
             overwrite=overwrite,
             progress=progress,
@@ -344,33 +410,40 @@ def _run_locked(
     evaluate_chunk: ChunkEvaluator | None,
     log: Callable[[str], None] | None,
     workers: int | None,
+    share: tuple[int, int] = (0, 1),
 ) -> SweepResult:
-    """:func:`run_sweep`'s work, with the folder's lock held."""
+    """:func:`run_sweep`'s work, with the folder's lock held: this process's share of the chunks
+    (``share = (index, count)``: chunk ``i`` is computed by process ``i mod count``); process 0
+    then merges every chunk."""
     from tqdm.auto import tqdm  # noqa: PLC0415
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     custom = evaluate_chunk is not None or context_builder is not None
     build: ContextBuilder = context_builder or build_context
     evaluate: ChunkEvaluator = evaluate_chunk or evaluate_chunk_rollout
-    out = _prepare_out(cfg, resume, overwrite)
+    index, count = share
+    out = _prepare_out(cfg, resume, overwrite, share)
     n_chunks = cfg.n_chunks
     spans = [
         (i * cfg.chunk_size, min(cfg.trials, (i + 1) * cfg.chunk_size)) for i in range(n_chunks)
     ]
     n_settings = max(1, len(controller_settings(cfg)))
+    mine = [i for i in range(n_chunks) if i % count == index]  # this process's share
     tables: dict[int, pd.DataFrame] = {}
     if resume:
-        for i, (a, b) in enumerate(spans):
+        for i in mine:
+            a, b = spans[i]
             t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
             if t is not None:
                 tables[i] = t
         if tables:
-            log(f"resuming: {len(tables)} of {n_chunks} chunks already on disk in {out}")
-    todo = [i for i in range(n_chunks) if i not in tables]
+            of = f" of this process's {len(mine)}" if count > 1 else f" of {n_chunks}"
+            log(f"resuming: {len(tables)}{of} chunks already on disk in {out}")
+    todo = [i for i in mine if i not in tables]
     context = build(cfg) if todo else None
     bar = tqdm(
-        total=n_chunks,
-        initial=n_chunks - len(todo),
+        total=len(mine),
+        initial=len(mine) - len(todo),
         desc="sweep",
         unit="chunk",
         disable=not progress,
@@ -419,6 +492,23 @@ def _run_locked(
                 finished(i, evaluate(cfg, context, a, b))
     finally:
         bar.close()
+    if count > 1:
+        # Every process has written its share (or stopped): process 0 merges what is on disk.
+        _barrier("dqjax-sweep-computed", count)
+        if index != 0:
+            files = [chunk_path(out, i) for i in sorted(tables)]
+            done = all(chunk_path(out, i).is_file() for i in range(n_chunks))
+            mine_table = (
+                pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
+                if tables
+                else pd.DataFrame()
+            )
+            return SweepResult(mine_table, pd.DataFrame(), out, tuple(files), done)
+        for i, (a, b) in enumerate(spans):
+            if i not in tables:
+                t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
+                if t is not None:
+                    tables[i] = t
     complete = len(tables) == n_chunks
     if tables:
         merged = pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
@@ -605,5 +695,6 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
         backend=cfg.backend,
         trial_offset=start,
         summary=False,
+        devices=cfg.devices,
     )
     return res.table

@@ -526,11 +526,12 @@ def _prepare(
     return _Prepared(static, args, batch, size, n, dtype)
 
 
-def _execute(model, prep: _Prepared):
-    """Run the compiled rollout of ``prep`` (split over local devices when it pays)."""
+def _execute(model, prep: _Prepared, devices=None):
+    """Run the compiled rollout of ``prep``, its trials split over ``devices`` (default: every
+    local device; ``dqjax.parallel.batch_devices``)."""
     static, args = prep.static, prep.args
     if is_concrete(model):
-        result = split_over_devices(_Bound(model, static), args, prep.size)
+        result = split_over_devices(_Bound(model, static), args, prep.size, devices=devices)
         if result is None:
             result = _core_jit(model, *args, static=static)
         return result
@@ -558,6 +559,7 @@ def rollout(
     normalize_goal: bool = False,
     solve: Solve | Mapping[str, Any] | None = None,
     controller_index: ArrayLike | None = None,
+    devices=None,
 ) -> Rollout:
     """Run a batch of closed-loop pose-to-pose trials and return their metrics (and recordings).
 
@@ -602,6 +604,10 @@ def rollout(
         controller_index: with several controllers, the index (into ``controller``) of each
             trial's law, integers broadcasting against the batch shape; traced (new values never
             recompile). ``bound_violations`` counts only for rows of bounded laws.
+        devices: the local devices the trials are sharded over (``jax.sharding`` mesh, one shard
+            per device, no communication): ``None``/``"all"`` every local device of the platform
+            in use, a number ``N`` the first ``N``, or a sequence of devices
+            (``dqjax.parallel.batch_devices``). Speed only: the numbers do not depend on it.
 
     Returns:
         A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array.
@@ -634,7 +640,7 @@ def rollout(
         solve=solve,
         controller_index=controller_index,
     )
-    out, records, _ = _execute(model, prep)
+    out, records, _ = _execute(model, prep, devices)
     batch, n, dtype = prep.batch, prep.n, prep.dtype
     # in table order (a compiled function returns its dict sorted by key)
     out = {k: out[k].reshape(batch) for k in A.metric_names(n, prep.static.cfg.sequence)}

@@ -1,0 +1,278 @@
+"""Whole jobs: the wall time of a sweep, split into phases, cold and warm.
+
+A job (``--job``) is a ``dqjax sweep`` command run in a fresh process, as a user runs it, so that
+process start, imports and JAX's start-up count. Inside that process the phases are timed by
+wrapping the sweep's functions (this harness only; the library has no timing state), and JAX's
+compilation events (``jax.monitoring``: tracing, lowering, XLA compile or a cache load) are
+attributed to the phase that caused them:
+
+- ``start_imports``: from spawning the process to the sweep's first line (Python, dqjax, JAX);
+- ``sampling_compile`` / ``sampling_run``: drawing the trials (the screw sampler's IK check);
+- ``rollout_compile`` / ``rollout_run``: the closed-loop rollouts of every chunk;
+- ``table``: trial descriptors, failure causes and the pandas tables of the chunks, the merge
+  and the summary (compilations included: ``table_compile``);
+- ``parquet``: the chunk files and ``results.parquet``; ``figures``: the PNGs;
+- ``other``: the rest of the wall time (argument checks, the summary print, process exit).
+
+``rollout_fraction`` is ``rollout_run / wall``: the share of the job that is the computation the
+user asked for. Runs: ``cold`` (``DQJAX_CACHE_DIR=off``: every program compiled), ``prime``
+(an empty cache folder, filled; not a user's case, reported for completeness) and ``warm`` (the
+same folder again: every program loaded).
+
+    python benchmarks/bench_sweep.py --job demo                 # make demo's sweep, CPU
+    python benchmarks/bench_sweep.py --job small                # the issue's 64-trial sweep
+    python benchmarks/bench_sweep.py --job paper --device gpu   # 10,000 goals x 21 settings, 8 s
+    python benchmarks/bench_sweep.py --job million --device gpu --runs cold
+
+Writes ``benchmarks/results/sweep_<job>_<device>.json`` (``--out``) with the device, the job's
+sizes (trials, settings, steps, trial-steps), the command, the date and every run's phases.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+# The jobs: `dqjax sweep` arguments (the demo's are those of `python -m dqjax.demo`).
+JOBS = {
+    "demo": [
+        "--trials", "2000", "--controllers", "all", "--gain", "k_all=2", "--bounds", "0.5,0.1",
+        "--duration", "4", "--chunk-size", "1000",
+    ],
+    "small": [
+        "--trials", "64", "--duration", "1", "--controllers", "proportional,sjoberg,decoupled",
+        "--gain", "k_all=1,3",
+    ],
+    # The paper-scale sweep (shared/design/measurements.md): 10,000 goals × every controller ×
+    # 3 gains, 8 s with a 20 ms joint-velocity lag; one chunk (a GPU wants large batches).
+    "paper": [
+        "--trials", "10000", "--controllers", "all", "--gain", "k_all=1,3,10", "--plant", "lag",
+        "--tau", "0.02", "--duration", "8", "--chunk-size", "10000",
+    ],
+    "million": [
+        "--trials", "1000000", "--controllers", "all", "--gain", "k_all=3", "--plant", "lag",
+        "--tau", "0.02", "--duration", "8", "--chunk-size", "100000",
+    ],
+}  # fmt: skip
+
+
+# ------------------------------------------------------------------------------- child process
+
+
+def _child(spec: dict) -> None:
+    """Run one job with its phases timed; write them to ``spec["result"]``."""
+    t_main = time.time()
+    import jax  # noqa: PLC0415
+
+    from dqjax import cli, plotting, results, sweep  # noqa: PLC0415
+
+    phases: dict[str, float] = {}
+    compiles: dict[str, float] = {}
+    stack: list[str] = ["other"]
+
+    def on_duration(event: str, duration: float, **kwargs) -> None:
+        if event.startswith("/jax/core/compile/"):
+            compiles[stack[-1]] = compiles.get(stack[-1], 0.0) + duration
+
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+
+    def timed(phase, fn):
+        def wrapper(*args, **kwargs):
+            stack.append(phase)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                phases[phase] = phases.get(phase, 0.0) + time.perf_counter() - t0
+                stack.pop()
+
+        return wrapper
+
+    sweep.build_context = timed("sampling", sweep.build_context)
+    sweep.evaluate_chunk_rollout = timed("chunks", sweep.evaluate_chunk_rollout)
+    results._chunk_metrics = timed("rollout", results._chunk_metrics)
+    sweep._write_parquet_atomic = timed("parquet", sweep._write_parquet_atomic)
+    sweep.summarize = timed("summary", sweep.summarize)
+    plotting.sweep_figures = timed("figures", plotting.sweep_figures)
+    argv = ["sweep", *spec["args"], "--out", spec["out"], "--overwrite", "--no-progress"]
+    cli.setup_process()
+    t_sweep = time.time()
+    status = cli.main(argv)
+    t_end = time.time()
+    from dqjax.info_cli import device_label  # noqa: PLC0415
+
+    Path(spec["result"]).write_text(
+        json.dumps(
+            {
+                "status": status,
+                "t_main": t_main,
+                "t_sweep": t_sweep,
+                "t_end": t_end,
+                "phases": phases,
+                "compiles": compiles,
+                "device": device_label(),
+                "devices": [str(d) for d in jax.devices()],
+                "jax": jax.__version__,
+            }
+        )
+    )
+
+
+# ------------------------------------------------------------------------------- parent
+
+
+def _sizes(args: list[str]) -> dict:
+    """trials, settings, steps and trial-steps of a job (its config, as the sweep resolves it)."""
+    sys.path.insert(0, str(ROOT))
+    from dqjax import cli, config  # noqa: PLC0415
+
+    ns = cli.build_parser().parse_args(["sweep", *args])
+    cfg = cli._sweep_config(ns)
+    est = config.estimate(cfg, memory=1)
+    return {
+        "trials": cfg.trials,
+        "settings": est["settings"],
+        "steps": cfg.steps,
+        "trial_steps": est["trial_steps"],
+        "chunk_size": cfg.chunk_size,
+        "plant": cfg.plant,
+        "controllers": list(cfg.controllers),
+    }
+
+
+def _run(job_args, env_extra, out_dir, label) -> dict:
+    """One job in a fresh process; its phases (s)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        result = Path(tmp) / "result.json"
+        spec = {"args": job_args, "out": str(out_dir), "result": str(result)}
+        env = {
+            **os.environ,
+            **env_extra,
+            "PYTHONPATH": f"{ROOT}:{os.environ.get('PYTHONPATH', '')}",
+        }
+        t_spawn = time.time()
+        proc = subprocess.run(
+            [sys.executable, __file__, "--child", json.dumps(spec)],
+            env=env, capture_output=True, text=True,
+        )  # fmt: skip
+        t_exit = time.time()
+        if proc.returncode != 0 or not result.is_file():
+            raise RuntimeError(f"{label} run failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        r = json.loads(result.read_text())
+    ph, cp = r["phases"], r["compiles"]
+    rollout_compile = cp.get("rollout", 0.0)
+    sampling_compile = cp.get("sampling", 0.0)
+    table = ph.get("chunks", 0.0) - ph.get("rollout", 0.0) + ph.get("summary", 0.0)
+    row = {
+        "run": label,
+        "wall_s": t_exit - t_spawn,
+        "start_imports_s": r["t_sweep"] - t_spawn,
+        "sampling_compile_s": sampling_compile,
+        "sampling_run_s": ph.get("sampling", 0.0) - sampling_compile,
+        "rollout_compile_s": rollout_compile,
+        "rollout_run_s": ph.get("rollout", 0.0) - rollout_compile,
+        "table_s": table,
+        "table_compile_s": cp.get("chunks", 0.0) + cp.get("summary", 0.0),
+        "parquet_s": ph.get("parquet", 0.0),
+        "figures_s": ph.get("figures", 0.0),
+        "compile_other_s": cp.get("other", 0.0) + cp.get("figures", 0.0),
+        "device": r["device"],
+        "devices": r["devices"],
+        "jax": r["jax"],
+    }
+    known = sum(
+        row[k]
+        for k in (
+            "start_imports_s", "sampling_compile_s", "sampling_run_s", "rollout_compile_s",
+            "rollout_run_s", "table_s", "parquet_s", "figures_s",
+        )
+    )  # fmt: skip
+    row["other_s"] = row["wall_s"] - known
+    row["rollout_fraction"] = row["rollout_run_s"] / row["wall_s"]
+    return row
+
+
+def _line(row: dict) -> str:
+    r = {k: (f"{v:.1f}" if isinstance(v, float) else v) for k, v in row.items()}
+    return (
+        f"{r['run']:>5}: wall {r['wall_s']} s | start+imports {r['start_imports_s']} | sampling "
+        f"{r['sampling_compile_s']} compile + {r['sampling_run_s']} run | rollout "
+        f"{r['rollout_compile_s']} compile + {r['rollout_run_s']} run | table {r['table_s']} | "
+        f"parquet {r['parquet_s']} | figures {r['figures_s']} | other {r['other_s']} | rollouts "
+        f"{100 * row['rollout_fraction']:.0f} % of the wall time"
+    )
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--job", choices=sorted(JOBS), default="demo")
+    p.add_argument("--device", choices=("cpu", "gpu", "auto"), default="cpu")
+    p.add_argument("--runs", default="cold,prime,warm", help="comma-separated: cold,prime,warm")
+    p.add_argument("--trials", type=int, help="override the job's number of trials")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more sweep arguments")
+    p.add_argument("--out", help="JSON path (default benchmarks/results/sweep_<job>_<device>.json)")
+    p.add_argument("--notes", default="", help="free text stored in the JSON (machine load etc.)")
+    args = p.parse_args(argv)
+    if args.child:
+        _child(json.loads(args.child))
+        return
+    job_args = list(JOBS[args.job]) + ["--device", args.device]
+    if args.trials:
+        job_args += ["--trials", str(args.trials)]
+    job_args += list(args.extra)
+    sizes = _sizes(job_args)
+    runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
+        cache = Path(tmp) / "cache"
+        for label in runs:
+            env = {"DQJAX_CACHE_DIR": "off"} if label == "cold" else {"DQJAX_CACHE_DIR": str(cache)}
+            if label not in ("cold", "prime", "warm"):
+                raise SystemExit(f"--runs: unknown run {label!r}")
+            load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+            row = _run(job_args, env, Path(tmp) / "out", label)
+            row["load_average_1min_before"] = load
+            rows.append(row)
+            print(_line(row), flush=True)
+    device = rows[0]["device"] if rows else args.device
+    import datetime as dt  # noqa: PLC0415
+    import platform  # noqa: PLC0415
+
+    record = {
+        "benchmark": "bench_sweep",
+        "job": args.job,
+        "command": "dqjax sweep " + " ".join(job_args),
+        "bench_command": " ".join([sys.executable, *sys.argv]),
+        "date": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "device": device,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "sizes": sizes,
+        "runs": rows,
+        "end_to_end_trial_steps_per_s": {
+            r["run"]: sizes["trial_steps"] / r["wall_s"] for r in rows
+        },
+        "rollout_trial_steps_per_s": {
+            r["run"]: sizes["trial_steps"] / max(r["rollout_run_s"], 1e-9) for r in rows
+        },
+        "notes": args.notes,
+    }
+    tag = "gpu" if "gpu" in device.lower() or "cuda" in device.lower() else "cpu"
+    out = Path(args.out) if args.out else HERE / "results" / f"sweep_{args.job}_{tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

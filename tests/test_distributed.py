@@ -1,0 +1,161 @@
+"""Sweeps spread by JAX's own runtime: the trials of a chunk sharded over local devices, the
+chunks over processes (``jax.distributed``). The table never depends on either: compared row for
+row with a single-device, single-process run; a process killed in the middle of its share and
+restarted with ``--resume`` loses and duplicates nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+SWEEP = [
+    "sweep", "--trials", "10", "--chunk-size", "3", "--goal", "configuration",
+    "--controllers", "proportional,decoupled", "--gain", "k_all=1,2", "--duration", "0.02",
+    "--no-progress", "--no-figures",
+]  # fmt: skip
+# 4 chunks (3, 3, 3, 1 trials) of 4 settings: process 0 computes chunks 0 and 2, process 1
+# chunks 1 and 3.
+
+
+def _env(cache: Path, **extra) -> dict:
+    # One CPU device per process and a shared compilation cache: the test's processes run the
+    # same programs, compiled once.
+    env = {**os.environ, "DQJAX_CPU_DEVICES": "1", "DQJAX_CACHE_DIR": str(cache)}
+    env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    env.pop("XLA_FLAGS", None)
+    env.update(extra)
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(out: Path, cache: Path, extra=(), **env) -> subprocess.Popen:
+    cmd = [sys.executable, str(TESTS / "sweep_processes.py"), *SWEEP, "--out", str(out), *extra]
+    return subprocess.Popen(
+        cmd, env=_env(cache, **env), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+
+
+def _processes(out: Path, cache: Path, extra=(), gates=(None, None)) -> list[subprocess.Popen]:
+    port = _free_port()
+    procs = []
+    for i, gate in enumerate(gates):
+        dist = [
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            "2",
+            "--process-id",
+            str(i),
+        ]
+        env = {"DQJAX_TEST_GATE": str(gate)} if gate else {}
+        procs.append(_start(out, cache, [*dist, *extra], **env))
+    return procs
+
+
+def _finish(procs, timeout=240) -> list[str]:
+    logs = []
+    for p in procs:
+        text, _ = p.communicate(timeout=timeout)
+        assert p.returncode == 0, text[-3000:]
+        logs.append(text)
+    return logs
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("xla-cache")
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory, cache):
+    """The reference: the same sweep in one process with one device."""
+    out = tmp_path_factory.mktemp("one")
+    _finish([_start(out, cache)])
+    return pd.read_parquet(out / "results.parquet")
+
+
+def test_two_processes_merge_the_table_of_one(tmp_path, cache, one_process):
+    out = tmp_path / "two"
+    logs = _finish(_processes(out, cache))
+    assert "process 1 of 2 wrote 2 chunk(s)" in logs[1]
+    merged = pd.read_parquet(out / "results.parquet")
+    pd.testing.assert_frame_equal(merged, one_process)
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [
+        f"chunk-{i:05d}.parquet" for i in range(4)
+    ]
+    assert json.loads((out / "COMPLETE").read_text())["rows"] == 40
+
+
+def test_a_killed_process_resumes_without_loss_or_duplicates(tmp_path, cache, one_process):
+    out = tmp_path / "killed"
+    gate = tmp_path / "gate"
+    procs = _processes(out, cache, gates=(None, gate))
+    deadline = time.monotonic() + 240
+    while not gate.exists():  # process 1 has written its first chunk and waits before the second
+        assert time.monotonic() < deadline and procs[1].poll() is None, procs[1].stdout.read()
+        time.sleep(0.2)
+    for p in procs[::-1]:  # killed in the middle of its share; process 0 with it (the job ends)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    chunks = out / "chunks"
+    kept = {p.name: p.stat().st_mtime_ns for p in chunks.glob("chunk-*.parquet")}
+    assert "chunk-00001.parquet" in kept and "chunk-00003.parquet" not in kept
+    assert not (out / "COMPLETE").exists()
+    logs = _finish(_processes(out, cache, extra=["--resume"]))
+    assert "resuming: 1 of this process's 2 chunks" in logs[1]
+    for name, mtime in kept.items():  # nothing on disk was computed again
+        assert (chunks / name).stat().st_mtime_ns == mtime, name
+    merged = pd.read_parquet(out / "results.parquet")
+    assert not merged.duplicated(["trial", "setting_index"]).any()
+    pd.testing.assert_frame_equal(merged, one_process)
+
+
+_SHARDED = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    import pandas as pd
+    from dqjax import config, sweep
+    assert len(jax.devices()) == 4
+    tables = {}
+    for devices in ("1", "4"):
+        cfg = config.from_mapping({
+            "trials": 7, "chunk_size": 3, "goal": "configuration", "duration": 0.05,
+            "controllers": ["bounded", "decoupled", "sjoberg"], "gains": {"k_all": [1, 3]},
+            "devices": devices, "out": sys.argv[1] + "/d" + devices,
+        })
+        tables[devices] = sweep.run_sweep(cfg, progress=False, figures=False,
+                                          log=lambda m: None).table
+    pd.testing.assert_frame_equal(tables["1"], tables["4"])
+    print(json.dumps({"rows": len(tables["4"])}))
+    """
+)
+
+
+def test_a_sweep_sharded_over_four_devices_equals_one_device(tmp_path):
+    """Chunks of 3, 3 and 1 trials × 6 settings (batches of 18 rows, padded to 20 on four
+    devices), three laws in one batch: the same table row for row."""
+    env = _env(tmp_path / "cache", XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env["DQJAX_CACHE_DIR"] = "off"
+    res = subprocess.run(
+        [sys.executable, "-c", _SHARDED, str(tmp_path)], env=env, capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads(res.stdout.strip().splitlines()[-1])["rows"] == 7 * 6
