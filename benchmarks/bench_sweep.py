@@ -149,19 +149,19 @@ def _sizes(args: list[str]) -> dict:
     }
 
 
-def _run(job_args, env_extra, out_dir, label) -> dict:
-    """One job in a fresh process; its phases (s)."""
+def _run(job_args, env_extra, out_dir, label, root=ROOT) -> dict:
+    """One job in a fresh process (the dqjax of the checkout ``root``); its phases (s)."""
     with tempfile.TemporaryDirectory() as tmp:
         result = Path(tmp) / "result.json"
         spec = {"args": job_args, "out": str(out_dir), "result": str(result)}
         env = {
             **os.environ,
             **env_extra,
-            "PYTHONPATH": f"{ROOT}:{os.environ.get('PYTHONPATH', '')}",
+            "PYTHONPATH": f"{root}:{os.environ.get('PYTHONPATH', '')}",
         }
         t_spawn = time.time()
         proc = subprocess.run(
-            [sys.executable, __file__, "--child", json.dumps(spec)],
+            [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
             env=env, capture_output=True, text=True,
         )  # fmt: skip
         t_exit = time.time()
@@ -222,6 +222,11 @@ def main(argv=None) -> None:
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more sweep arguments")
     p.add_argument("--out", help="JSON path (default benchmarks/results/sweep_<job>_<device>.json)")
     p.add_argument("--notes", default="", help="free text stored in the JSON (machine load etc.)")
+    p.add_argument(
+        "--root",
+        default=str(ROOT),
+        help="the checkout whose dqjax runs the job (default: this one; another for before/after)",
+    )
     args = p.parse_args(argv)
     if args.child:
         _child(json.loads(args.child))
@@ -232,6 +237,8 @@ def main(argv=None) -> None:
     job_args += list(args.extra)
     sizes = _sizes(job_args)
     runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+    if "warm" in runs and "prime" not in runs[: runs.index("warm")]:
+        runs.insert(runs.index("warm"), "prime")  # a warm run needs a filled cache
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         cache = Path(tmp) / "cache"
@@ -240,7 +247,7 @@ def main(argv=None) -> None:
             if label not in ("cold", "prime", "warm"):
                 raise SystemExit(f"--runs: unknown run {label!r}")
             load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-            row = _run(job_args, env, Path(tmp) / "out", label)
+            row = _run(job_args, env, Path(tmp) / "out", label, args.root)
             row["load_average_1min_before"] = load
             rows.append(row)
             print(_line(row), flush=True)
@@ -266,6 +273,7 @@ def main(argv=None) -> None:
             r["run"]: sizes["trial_steps"] / max(r["rollout_run_s"], 1e-9) for r in rows
         },
         "notes": args.notes,
+        "root": args.root,
     }
     tag = "gpu" if "gpu" in device.lower() or "cuda" in device.lower() else "cpu"
     out = Path(args.out) if args.out else HERE / "results" / f"sweep_{args.job}_{tag}.json"

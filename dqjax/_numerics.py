@@ -8,6 +8,7 @@ branches on array values and no global masks.
 from __future__ import annotations
 
 import contextlib
+import threading
 from typing import Any
 
 import jax
@@ -153,7 +154,7 @@ def materialize(tree):
     floats (structural values) pass unchanged. Values and derivatives are those of the identity
     (custom JVP). See ``docs/performance.md``.
     """
-    if not _ENABLED[0]:
+    if not _ENABLED.enabled:
         return tree
     leaves, treedef = jax.tree.flatten(tree)
     where = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array)]
@@ -165,9 +166,16 @@ def materialize(tree):
     return jax.tree.unflatten(treedef, leaves)
 
 
-# Set only while a program is traced, from a static argument of that program (the closed loop's
-# StepConfig), so the choice is part of the compiled program's key; never set between traces.
-_ENABLED = [True]
+class _Boundaries(threading.local):
+    """Set only while a program is traced, from a static argument of that program (the closed
+    loop's StepConfig), so the choice is part of the compiled program's key; never set between
+    traces. Per thread: a program traced in another thread at the same time (``dqjax sweep``
+    compiles its rollout while it samples the trials) has its own."""
+
+    enabled = True
+
+
+_ENABLED = _Boundaries()
 
 
 @contextlib.contextmanager
@@ -180,12 +188,12 @@ def fusion_boundaries(enabled: bool):
     compiled program must not depend on state that is not part of its key. The differentiable
     configuration of the loop traces without boundaries: they cost compile time in a gradient and
     its joints run as a loop anyway."""
-    previous = _ENABLED[0]
-    _ENABLED[0] = bool(enabled)
+    previous = _ENABLED.enabled
+    _ENABLED.enabled = bool(enabled)
     try:
         yield
     finally:
-        _ENABLED[0] = previous
+        _ENABLED.enabled = previous
 
 
 @jax.custom_jvp

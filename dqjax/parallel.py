@@ -119,7 +119,7 @@ def _is_trial_leaf(x, size: int) -> bool:
     return getattr(x, "ndim", 0) >= 1 and x.shape[0] == size
 
 
-def split_over_devices(fn, args: tuple, size: int, key=None, devices=None):
+def split_over_devices(fn, args: tuple, size: int, key=None, devices=None, compile_only=False):
     """``fn(*args)`` with the trials (leaves whose leading axis is ``size``) split over devices.
 
     ``fn`` must be element-wise over trials, return arrays whose leading axis is the batch, and be
@@ -134,7 +134,9 @@ def split_over_devices(fn, args: tuple, size: int, key=None, devices=None):
     local device). (``key`` is accepted for compatibility and ignored.)
 
     Returns ``None`` when there is nothing to split (one device, fewer trials than devices, or
-    traced arguments inside someone else's ``jit``); the caller then runs ``fn`` itself.
+    traced arguments inside someone else's ``jit``); the caller then runs ``fn`` itself. With
+    ``compile_only`` the sharded program is compiled into JAX's caches and not run (returns
+    ``True``, or ``None`` as above).
     """
     del key
     devices = batch_devices(devices)
@@ -152,6 +154,9 @@ def split_over_devices(fn, args: tuple, size: int, key=None, devices=None):
         return x
 
     args = jax.tree.map(pad, args)
+    if compile_only:
+        _sharded.lower(args, fn=fn, devices=tuple(devices), size=padded).compile()
+        return True
     out = _sharded(args, fn=fn, devices=tuple(devices), size=padded)
     if padded != size:
         out = jax.tree.map(lambda x: x[:size], out)

@@ -350,17 +350,11 @@ def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.D
     The Jacobians are computed in blocks of ``block`` rows (default: all at once), so that the
     chunks of a sweep share one compiled program.
     """
-    from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
-
     n = int(model.n_joints)
     q = table[[f"final_q_{i + 1}" for i in range(n)]].to_numpy(float)
     finite = np.all(np.isfinite(q), axis=-1)  # a diverged trial may have none
-    q_safe = np.where(finite[:, None], q, 0.0).astype(jnp.result_type(float))
-    if len(q):
-        J = in_blocks(lambda x: geometric_jacobian(model, x), block or len(q), q_safe)
-        sigma = np.linalg.svd(np.asarray(J, float), compute_uv=False)[..., -1]
-    else:
-        sigma = np.zeros(0)
+    q_safe = np.where(finite[:, None], q, 0.0)
+    sigma = _sigma_min(model, q_safe, block or len(q)) if len(q) else np.zeros(0)
     lower, upper = np.asarray(model.lower, float), np.asarray(model.upper, float)
     margin = np.min(np.minimum(q_safe - lower, upper - q_safe), axis=-1) if len(q) else np.zeros(0)
     sigma, margin = np.where(finite, sigma, np.nan), np.where(finite, margin, np.nan)
@@ -373,6 +367,16 @@ def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.D
         "timeout",
     )
     return table.assign(sigma_min_final=sigma, limit_margin_final=margin, failure=cause)
+
+
+def _sigma_min(model, q: np.ndarray, block: int) -> np.ndarray:
+    """``σ_min(J_g(q))`` of joint rows ``q (N, n)``: the Jacobians in blocks of ``block`` rows
+    (one compiled shape), their singular values in numpy."""
+    from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
+
+    q = np.asarray(q, jnp.result_type(float))
+    J = in_blocks(lambda x: geometric_jacobian(model, x), block, q)
+    return np.linalg.svd(np.asarray(J, float), compute_uv=False)[..., -1]
 
 
 def _as_trials(model, trials, seed):
@@ -394,14 +398,19 @@ def setting_label(gains: Mapping[str, float]) -> str:
     return " ".join(f"{k}={float(v):g}" for k, v in gains.items())
 
 
-def _chunk_metrics(model, laws, rows, q0, goal, run_kwargs) -> dict[str, np.ndarray]:
+def _chunk_metrics(
+    model, laws, rows, q0, goal, run_kwargs, compile_only: bool = False
+) -> dict[str, np.ndarray] | None:
     """Metrics of one batch's rollout as numpy arrays: ``rows`` holds the batch's per-row gains,
-    law index and plant parameters (:func:`_run_chunks`)."""
+    law index and plant parameters (:func:`_run_chunks`). ``compile_only``: compile, return
+    ``None``."""
     gains, law, plant_params = rows
     res = rollout(
         model, laws, gains, q0, goal, controller_index=law if len(laws) > 1 else None,
-        plant_options=plant_params, **run_kwargs,
+        plant_options=plant_params, compile_only=compile_only, **run_kwargs,
     )  # fmt: skip
+    if res is None:
+        return None
     return {k: np.asarray(v) for k, v in res.metrics.items()}
 
 
@@ -434,8 +443,8 @@ class _Setting(NamedTuple):
 
 
 def _run_chunks(
-    model, laws, settings, q0, goal, size, run_kwargs, progress, pool=None
-) -> dict[str, np.ndarray]:
+    model, laws, settings, q0, goal, size, run_kwargs, progress, pool=None, compile_only=False
+) -> dict[str, np.ndarray] | None:
     """Run every (setting, trial) pair in batches of ``size`` rows (the last one padded with its
     last row, so every batch has one shape); returns metrics as ``(S·N,)`` arrays.
 
@@ -477,6 +486,8 @@ def _run_chunks(
         )
         return (laws, batch, q0[rows], goal[rows], run_kwargs)  # numpy, gathered on the host
 
+    if compile_only:  # every batch has the first one's shapes
+        return _chunk_metrics(model, *task(starts[0]), compile_only=True)
     done: dict[int, dict[str, np.ndarray]] = {}
     if pool is None:
         results = ((i, _chunk_metrics(model, *task(a))) for i, a in enumerate(starts))
@@ -556,7 +567,8 @@ def evaluate(
     summary: bool = True,
     solve=None,
     devices=None,
-) -> Results:
+    compile_only: bool = False,
+) -> Results | None:
     """Run ``trials`` for every controller × gain setting × plant and tabulate the metrics.
 
     Args:
@@ -595,6 +607,10 @@ def evaluate(
         devices: the local devices each batch's trials are sharded over (``None``/``"all"``:
             every local device; a number ``N``: the first ``N``; see :func:`dqjax.rollout`).
             Speed only. Worker processes (``workers > 1``) use one device each.
+        compile_only: compile the programs of this evaluation (rollouts, trial descriptors,
+            failure causes) into JAX's caches without running the rollouts, and return ``None``:
+            a later evaluation of the same sizes then compiles nothing (``dqjax sweep`` does
+            this while it samples its trials).
 
     Returns:
         :class:`Results` ``(table, summary)``; the table's columns are :func:`table_columns`.
@@ -655,9 +671,17 @@ def evaluate(
             ]  # fmt: skip
             size = int(chunk_size) if pad else min(int(chunk_size), len(rows) * n)
             kw = dict(run_kwargs, plant=plant_obj)
-            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool)
+            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool, compile_only)
+            if m is None:
+                continue
             for r, key in enumerate(keys):
                 metrics_of[key] = {k: v[r * n : (r + 1) * n] for k, v in m.items()}
+    if compile_only:  # and the failure causes' Jacobians, on their block's shape
+        rows_total = n * len(pairs) * len(plants_)
+        _sigma_min(
+            model, np.zeros((1, int(model.n_joints))), int(chunk_size) if pad else rows_total
+        )
+        return None
     for j, ((pname, _), pcols) in enumerate(zip(plants_, plant_cols, strict=True)):
         for i, (c, g) in enumerate(pairs):
             cols: dict[str, Any] = {

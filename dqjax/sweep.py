@@ -440,16 +440,7 @@ def _run_locked(
             of = f" of this process's {len(mine)}" if count > 1 else f" of {n_chunks}"
             log(f"resuming: {len(tables)}{of} chunks already on disk in {out}")
     todo = [i for i in mine if i not in tables]
-    context = build(cfg) if todo else None
-    bar = tqdm(
-        total=len(mine),
-        initial=len(mine) - len(todo),
-        desc="sweep",
-        unit="chunk",
-        disable=not progress,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
+    initial = len(mine) - len(todo)
     if stop_after is not None:
         todo = todo[: max(stop_after, 0)]
     if custom:  # a replaced evaluator need not be importable in another process (checked above)
@@ -457,6 +448,22 @@ def _run_locked(
     else:
         work = sum(spans[i][1] - spans[i][0] for i in todo) * n_settings * cfg.steps
         n_workers = resolve_workers(cfg, len(todo), workers, trial_steps=work)
+    # The default evaluator's programs compile while the trials are drawn (in this process).
+    ahead = None
+    if todo and n_workers == 1 and evaluate is evaluate_chunk_rollout:
+        ahead = _CompileAhead(cfg)
+    context = build(cfg) if todo else None
+    if ahead is not None:
+        ahead.join()
+    bar = tqdm(
+        total=len(mine),
+        initial=initial,
+        desc="sweep",
+        unit="chunk",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
     trial_steps = 0
     t_start = time.perf_counter()
 
@@ -665,6 +672,29 @@ def plant_options_of(cfg: SweepConfig) -> dict | None:
     return None
 
 
+def _evaluate_kwargs(cfg: SweepConfig, settings) -> dict:
+    """The arguments of :func:`dqjax.results.evaluate` for a chunk of the sweep ``cfg`` (one
+    place, so that the compile-ahead of :class:`_CompileAhead` runs the chunks' programs)."""
+    from dqjax.kinematics.solve import Solve  # noqa: PLC0415
+
+    return dict(
+        settings=settings,
+        plant=cfg.plant,
+        plant_options=plant_options_of(cfg),
+        dt=cfg.dt,
+        steps=cfg.steps,
+        chunk_size=min(cfg.chunk_size, cfg.trials) * max(1, len(settings)),
+        pad=True,
+        seed=cfg.seed,
+        tolerance=(cfg.pos_tol, cfg.rot_tol),
+        damping=cfg.damping,
+        solve=Solve(cfg.solve_frame, cfg.damping_scheme, cfg.epsilon, cfg.lambda2_max),
+        backend=cfg.backend,
+        summary=False,
+        devices=cfg.devices,
+    )
+
+
 def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop: int):
     """The table rows of trials ``[start, stop)``: :func:`dqjax.results.evaluate` of those trials
     with every (controller, gains) setting of the sweep.
@@ -673,28 +703,63 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
     gain setting as per-row data), the last, shorter chunk padded to it, so the whole sweep runs
     one compiled rollout.
     """
-    from dqjax.kinematics.solve import Solve  # noqa: PLC0415
     from dqjax.results import evaluate  # noqa: PLC0415
 
-    plant_options = plant_options_of(cfg)
-    solve = Solve(cfg.solve_frame, cfg.damping_scheme, cfg.epsilon, cfg.lambda2_max)
-    res = evaluate(
-        ctx.chain,
-        ctx.trials.select(np.arange(start, stop)),
-        settings=ctx.settings,
-        plant=cfg.plant,
-        plant_options=plant_options,
-        dt=cfg.dt,
-        steps=cfg.steps,
-        chunk_size=min(cfg.chunk_size, cfg.trials) * max(1, len(ctx.settings)),
-        pad=True,
-        seed=cfg.seed,
-        tolerance=(cfg.pos_tol, cfg.rot_tol),
-        damping=cfg.damping,
-        solve=solve,
-        backend=cfg.backend,
-        trial_offset=start,
-        summary=False,
-        devices=cfg.devices,
-    )
+    trials = ctx.trials.select(np.arange(start, stop))
+    res = evaluate(ctx.chain, trials, trial_offset=start, **_evaluate_kwargs(cfg, ctx.settings))
     return res.table
+
+
+class _CompileAhead:
+    """Compiles a sweep's chunk programs (the rollout, the trial descriptors, the failure
+    causes) in a thread while the trials are drawn: XLA compiles without Python's lock, so on a
+    machine of several cores the sampler's and the rollout's compilations overlap (seconds of a
+    cold run; a warm run loads them from the cache either way). The thread traces with the
+    caller's dtype and device (JAX's context settings are per thread). :meth:`join` waits and
+    re-raises its error; the chunks then find every program compiled."""
+
+    def __init__(self, cfg: SweepConfig):
+        import threading  # noqa: PLC0415
+
+        import jax  # noqa: PLC0415
+
+        self.error: BaseException | None = None
+        x64, device = bool(jax.config.jax_enable_x64), jax.config.jax_default_device
+
+        def run():
+            import contextlib  # noqa: PLC0415
+
+            try:
+                with contextlib.ExitStack() as stack:
+                    if device is not None:
+                        stack.enter_context(jax.default_device(device))
+                    stack.enter_context(jax.enable_x64(x64))
+                    _compile_chunk(cfg)
+            except BaseException as exc:  # noqa: BLE001  (re-raised by join)
+                self.error = exc
+
+        self.thread = threading.Thread(target=run, name="dqjax-compile-ahead", daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+
+
+def _compile_chunk(cfg: SweepConfig) -> None:
+    """:func:`dqjax.results.evaluate` of a chunk's shapes in ``compile_only`` mode (placeholder
+    trials: the start ``q = 0`` and the identity goal; only their shapes and dtype matter)."""
+    from dqjax.results import evaluate  # noqa: PLC0415
+    from dqjax.trials import Trials  # noqa: PLC0415
+
+    chain = robot_chain(cfg)
+    n, joints = min(cfg.chunk_size, cfg.trials), int(chain.n_joints)
+    q0 = np.zeros((n, joints), cfg.dtype)
+    goal = np.zeros((n, 8), cfg.dtype)
+    goal[:, 0] = 1.0
+    trials = Trials(
+        q0=q0, goal=goal, valid=np.ones(n, bool), reason=np.zeros(n, np.int32), q_goal=q0,
+        info={}, key=None, kind=cfg.goal,
+    )  # fmt: skip
+    evaluate(chain, trials, compile_only=True, **_evaluate_kwargs(cfg, controller_settings(cfg)))

@@ -17,7 +17,7 @@ _FINISHED = re.compile(r"Finished XLA compilation of jit\((\w+)\)")
 
 
 class _Compiles(logging.Handler):
-    """Collects the names of the programs XLA compiles (``jax.log_compiles``)."""
+    """Collects the names of the programs XLA compiles (JAX's compile log)."""
 
     def __init__(self):
         super().__init__(logging.DEBUG)
@@ -39,7 +39,7 @@ def _dqjax_functions() -> set[str]:
     return names
 
 
-def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path):
+def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path, monkeypatch):
     cfg = config.from_mapping(
         {
             "controllers": ["proportional", "sjoberg", "decoupled"],
@@ -56,20 +56,27 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path)
     logger.addHandler(handler)
     per_chunk: list[list[str]] = []
 
+    real = sweep.evaluate_chunk_rollout
+
     def evaluate_chunk(cfg, ctx, start, stop):
         before = len(handler.names)
-        table = sweep.evaluate_chunk_rollout(cfg, ctx, start, stop)
+        table = real(cfg, ctx, start, stop)
         per_chunk.append(handler.names[before:])
         return table
 
+    # in place of the default evaluator (so the sweep compiles ahead, as it does for users)
+    monkeypatch.setattr(sweep, "evaluate_chunk_rollout", evaluate_chunk)
+    # JAX logs every compilation at DEBUG level (``jax.log_compiles`` only raises the level, and
+    # only in its own thread: the sweep compiles in a second one)
+    level, propagate = logger.level, logger.propagate
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False
     try:
-        with jax.log_compiles(True):
-            res = sweep.run_sweep(
-                cfg, progress=False, figures=False, evaluate_chunk=evaluate_chunk,
-                log=lambda msg: None,
-            )  # fmt: skip
+        res = sweep.run_sweep(cfg, progress=False, figures=False, log=lambda msg: None)
     finally:
         logger.removeHandler(handler)
+        logger.setLevel(level)
+        logger.propagate = propagate
     assert res.complete and len(res.table) == 10 * 6
     counts = Counter(handler.names)
     ours = {name: k for name, k in counts.items() if name in _dqjax_functions()}
@@ -77,4 +84,5 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path)
     rollouts = counts["_core_static"] + counts["_sharded"]
     assert rollouts == 1, counts  # six settings, three laws: one compiled rollout
     assert max(ours.values()) == 1, ours
-    assert len(per_chunk) == 2 and per_chunk[1] == [], per_chunk  # the shorter chunk: nothing
+    # compiled ahead while the trials were drawn: the chunks, the shorter one too, compile nothing
+    assert per_chunk == [[], []], per_chunk

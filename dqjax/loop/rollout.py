@@ -526,15 +526,24 @@ def _prepare(
     return _Prepared(static, args, batch, size, n, dtype)
 
 
-def _execute(model, prep: _Prepared, devices=None):
+def _execute(model, prep: _Prepared, devices=None, compile_only: bool = False):
     """Run the compiled rollout of ``prep``, its trials split over ``devices`` (default: every
-    local device; ``dqjax.parallel.batch_devices``)."""
+    local device; ``dqjax.parallel.batch_devices``). ``compile_only``: compile it into JAX's
+    caches, run nothing, return ``None``."""
     static, args = prep.static, prep.args
     if is_concrete(model):
-        result = split_over_devices(_Bound(model, static), args, prep.size, devices=devices)
+        result = split_over_devices(
+            _Bound(model, static), args, prep.size, devices=devices, compile_only=compile_only
+        )
         if result is None:
+            if compile_only:
+                _core_jit.lower(model, *args, static=static).compile()
+                return None
             result = _core_jit(model, *args, static=static)
-        return result
+        return None if compile_only else result
+    if compile_only:
+        _core_traced_jit.lower(model, *args, static=static).compile()
+        return None
     return _core_traced_jit(model, *args, static=static)
 
 
@@ -560,7 +569,8 @@ def rollout(
     solve: Solve | Mapping[str, Any] | None = None,
     controller_index: ArrayLike | None = None,
     devices=None,
-) -> Rollout:
+    compile_only: bool = False,
+) -> Rollout | None:
     """Run a batch of closed-loop pose-to-pose trials and return their metrics (and recordings).
 
     Args:
@@ -608,6 +618,10 @@ def rollout(
             per device, no communication): ``None``/``"all"`` every local device of the platform
             in use, a number ``N`` the first ``N``, or a sequence of devices
             (``dqjax.parallel.batch_devices``). Speed only: the numbers do not depend on it.
+        compile_only: compile the program these arguments run (into JAX's caches: a later call
+            with arguments of the same shapes runs at once) and return ``None`` without running
+            it; for compiling while something else runs (``dqjax sweep`` compiles its rollout
+            while it samples the trials).
 
     Returns:
         A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array.
@@ -640,6 +654,8 @@ def rollout(
         solve=solve,
         controller_index=controller_index,
     )
+    if compile_only:
+        return _execute(model, prep, devices, compile_only=True)
     out, records, _ = _execute(model, prep, devices)
     batch, n, dtype = prep.batch, prep.n, prep.dtype
     # in table order (a compiled function returns its dict sorted by key)
