@@ -71,29 +71,40 @@ JOBS = {
 def _child(spec: dict) -> None:
     """Run one job with its phases timed; write them to ``spec["result"]``."""
     t_main = time.time()
+    import threading  # noqa: PLC0415
+
     import jax  # noqa: PLC0415
 
     from dqjax import cli, plotting, results, sweep  # noqa: PLC0415
 
     phases: dict[str, float] = {}
     compiles: dict[str, float] = {}
-    stack: list[str] = ["other"]
+    local = threading.local()  # the phase stack of each thread (the sweep compiles in a second)
+
+    def stack() -> list[str]:
+        if not hasattr(local, "stack"):  # phases of another thread are kept apart: "thread:..."
+            main = threading.current_thread() is threading.main_thread()
+            local.stack = ["other" if main else "thread:other"]
+        return local.stack
 
     def on_duration(event: str, duration: float, **kwargs) -> None:
         if event.startswith("/jax/core/compile/"):
-            compiles[stack[-1]] = compiles.get(stack[-1], 0.0) + duration
+            top = stack()[-1]
+            compiles[top] = compiles.get(top, 0.0) + duration
 
     jax.monitoring.register_event_duration_secs_listener(on_duration)
 
     def timed(phase, fn):
         def wrapper(*args, **kwargs):
-            stack.append(phase)
+            main = threading.current_thread() is threading.main_thread()
+            name = phase if main else f"thread:{phase}"
+            stack().append(name)
             t0 = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                phases[phase] = phases.get(phase, 0.0) + time.perf_counter() - t0
-                stack.pop()
+                phases[name] = phases.get(name, 0.0) + time.perf_counter() - t0
+                stack().pop()
 
         return wrapper
 
@@ -103,6 +114,11 @@ def _child(spec: dict) -> None:
     sweep._write_parquet_atomic = timed("parquet", sweep._write_parquet_atomic)
     sweep.summarize = timed("summary", sweep.summarize)
     plotting.sweep_figures = timed("figures", plotting.sweep_figures)
+    if hasattr(sweep, "_compile_chunk"):  # compiled ahead, in a thread, while sampling
+        if spec.get("no_ahead"):  # for an A/B measurement: the thread does nothing
+            sweep._compile_chunk = lambda cfg: None
+        sweep._compile_chunk = timed("ahead", sweep._compile_chunk)
+        sweep._CompileAhead.join = timed("ahead_wait", sweep._CompileAhead.join)
     argv = ["sweep", *spec["args"], "--out", spec["out"], "--overwrite", "--no-progress"]
     cli.setup_process()
     t_sweep = time.time()
@@ -149,11 +165,11 @@ def _sizes(args: list[str]) -> dict:
     }
 
 
-def _run(job_args, env_extra, out_dir, label, root=ROOT) -> dict:
+def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False) -> dict:
     """One job in a fresh process (the dqjax of the checkout ``root``); its phases (s)."""
     with tempfile.TemporaryDirectory() as tmp:
         result = Path(tmp) / "result.json"
-        spec = {"args": job_args, "out": str(out_dir), "result": str(result)}
+        spec = {"args": job_args, "out": str(out_dir), "result": str(result), "no_ahead": no_ahead}
         env = {
             **os.environ,
             **env_extra,
@@ -169,7 +185,10 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT) -> dict:
             raise RuntimeError(f"{label} run failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
         r = json.loads(result.read_text())
     ph, cp = r["phases"], r["compiles"]
-    rollout_compile = cp.get("rollout", 0.0)
+    # The compile-ahead thread (its programs: rollout, descriptors, failure causes) overlaps the
+    # sampling; only the wait for it after the sampling adds to the wall time, counted as
+    # rollout compilation (with what the chunks still compile themselves).
+    rollout_compile = cp.get("rollout", 0.0) + ph.get("ahead_wait", 0.0)
     sampling_compile = cp.get("sampling", 0.0)
     table = ph.get("chunks", 0.0) - ph.get("rollout", 0.0) + ph.get("summary", 0.0)
     row = {
@@ -178,8 +197,10 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT) -> dict:
         "start_imports_s": r["t_sweep"] - t_spawn,
         "sampling_compile_s": sampling_compile,
         "sampling_run_s": ph.get("sampling", 0.0) - sampling_compile,
+        "compile_ahead_s": ph.get("thread:ahead", 0.0),
+        "compile_ahead_wait_s": ph.get("ahead_wait", 0.0),
         "rollout_compile_s": rollout_compile,
-        "rollout_run_s": ph.get("rollout", 0.0) - rollout_compile,
+        "rollout_run_s": ph.get("rollout", 0.0) - cp.get("rollout", 0.0),
         "table_s": table,
         "table_compile_s": cp.get("chunks", 0.0) + cp.get("summary", 0.0),
         "parquet_s": ph.get("parquet", 0.0),
@@ -205,7 +226,8 @@ def _line(row: dict) -> str:
     r = {k: (f"{v:.1f}" if isinstance(v, float) else v) for k, v in row.items()}
     return (
         f"{r['run']:>5}: wall {r['wall_s']} s | start+imports {r['start_imports_s']} | sampling "
-        f"{r['sampling_compile_s']} compile + {r['sampling_run_s']} run | rollout "
+        f"{r['sampling_compile_s']} compile + {r['sampling_run_s']} run (compiling ahead "
+        f"{r['compile_ahead_s']}) | rollout "
         f"{r['rollout_compile_s']} compile + {r['rollout_run_s']} run | table {r['table_s']} | "
         f"parquet {r['parquet_s']} | figures {r['figures_s']} | other {r['other_s']} | rollouts "
         f"{100 * row['rollout_fraction']:.0f} % of the wall time"
@@ -222,6 +244,11 @@ def main(argv=None) -> None:
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more sweep arguments")
     p.add_argument("--out", help="JSON path (default benchmarks/results/sweep_<job>_<device>.json)")
     p.add_argument("--notes", default="", help="free text stored in the JSON (machine load etc.)")
+    p.add_argument(
+        "--no-compile-ahead",
+        action="store_true",
+        help="the sweep does not compile its chunk programs while sampling (A/B measurement)",
+    )
     p.add_argument(
         "--root",
         default=str(ROOT),
@@ -247,7 +274,7 @@ def main(argv=None) -> None:
             if label not in ("cold", "prime", "warm"):
                 raise SystemExit(f"--runs: unknown run {label!r}")
             load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-            row = _run(job_args, env, Path(tmp) / "out", label, args.root)
+            row = _run(job_args, env, Path(tmp) / "out", label, args.root, args.no_compile_ahead)
             row["load_average_1min_before"] = load
             rows.append(row)
             print(_line(row), flush=True)
@@ -274,6 +301,7 @@ def main(argv=None) -> None:
         },
         "notes": args.notes,
         "root": args.root,
+        "compile_ahead": not args.no_compile_ahead,
     }
     tag = "gpu" if "gpu" in device.lower() or "cuda" in device.lower() else "cpu"
     out = Path(args.out) if args.out else HERE / "results" / f"sweep_{args.job}_{tag}.json"

@@ -448,9 +448,10 @@ def _run_locked(
     else:
         work = sum(spans[i][1] - spans[i][0] for i in todo) * n_settings * cfg.steps
         n_workers = resolve_workers(cfg, len(todo), workers, trial_steps=work)
-    # The default evaluator's programs compile while the trials are drawn (in this process).
+    # The default evaluator's programs compile while the trials are drawn (in this process),
+    # where there are cores to spare.
     ahead = None
-    if todo and n_workers == 1 and evaluate is evaluate_chunk_rollout:
+    if todo and n_workers == 1 and evaluate is evaluate_chunk_rollout and _compile_ahead_pays():
         ahead = _CompileAhead(cfg)
     context = build(cfg) if todo else None
     if ahead is not None:
@@ -708,6 +709,20 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
     trials = ctx.trials.select(np.arange(start, stop))
     res = evaluate(ctx.chain, trials, trial_offset=start, **_evaluate_kwargs(cfg, ctx.settings))
     return res.table
+
+
+COMPILE_AHEAD_MIN_CORES = 4
+"""Cores from which a sweep compiles its chunk programs while it draws the trials. Measured on
+the 2-core CPU (the 64-trial sweep of ``benchmarks/bench_sweep.py --job small``, cold): 32.6 s
+with, 28.2 s without: XLA's CPU compiler already uses both cores, and two compilations at once
+slowed each other by ~2.4×. Machines with more cores (GPU hosts) are where it can pay; A/B there
+with ``bench_sweep.py --no-compile-ahead``."""
+
+
+def _compile_ahead_pays() -> bool:
+    from dqjax.parallel import available_cores  # noqa: PLC0415
+
+    return len(available_cores()) >= COMPILE_AHEAD_MIN_CORES
 
 
 class _CompileAhead:

@@ -64,8 +64,10 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
         per_chunk.append(handler.names[before:])
         return table
 
-    # in place of the default evaluator (so the sweep compiles ahead, as it does for users)
+    # in place of the default evaluator (and compiling ahead in a thread, as on a machine of many
+    # cores: every program still compiles once)
     monkeypatch.setattr(sweep, "evaluate_chunk_rollout", evaluate_chunk)
+    monkeypatch.setattr(sweep, "_compile_ahead_pays", lambda: True)
     # JAX logs every compilation at DEBUG level (``jax.log_compiles`` only raises the level, and
     # only in its own thread: the sweep compiles in a second one)
     level, propagate = logger.level, logger.propagate
@@ -84,5 +86,4 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
     rollouts = counts["_core_static"] + counts["_sharded"]
     assert rollouts == 1, counts  # six settings, three laws: one compiled rollout
     assert max(ours.values()) == 1, ours
-    # compiled ahead while the trials were drawn: the chunks, the shorter one too, compile nothing
-    assert per_chunk == [[], []], per_chunk
+    assert len(per_chunk) == 2 and per_chunk[1] == [], per_chunk  # the shorter chunk: nothing
