@@ -141,7 +141,7 @@ def split_over_devices(fn, args: tuple, size: int, key=None, devices=None, compi
     del key
     devices = batch_devices(devices)
     leaves = jax.tree.leaves(args)
-    if len(devices) < 2 or size < len(devices) or any(isinstance(x, _Tracer) for x in leaves):
+    if len(devices) < 2 or size < len(devices) or is_traced(leaves):
         return None
     k = len(devices)
     padded = -(-size // k) * k
@@ -172,6 +172,21 @@ def _sharded(args, *, fn, devices: tuple, size: int):
     specs = jax.tree.map(lambda x: P("batch") if _is_trial_leaf(x, size) else P(), args)
     mapped = _shard_map(lambda *a: fn(*a), mesh=mesh, in_specs=tuple(specs), out_specs=P("batch"))
     return mapped(*args)
+
+
+def is_traced(tree) -> bool:
+    """Whether a leaf of ``tree`` is a tracer (the caller is inside ``jit``, ``grad``, ...)."""
+    return any(isinstance(x, _Tracer) for x in jax.tree.leaves(tree))
+
+
+def shard_map_batch(fn, devices: Sequence, batch: Sequence[bool]):
+    """``fn`` under ``shard_map`` on a 1-D mesh ``("batch",)`` of ``devices``: the arguments
+    flagged in ``batch`` split along their leading axis, the others replicated, the outputs
+    replicated (``fn`` makes them so, e.g. by ``psum`` over ``"batch"``)."""
+    mesh = jax.sharding.Mesh(np.array(list(devices)), ("batch",))
+    P = jax.sharding.PartitionSpec
+    specs = tuple(P("batch") if b else P() for b in batch)
+    return _shard_map(fn, mesh=mesh, in_specs=specs, out_specs=P())
 
 
 def _shard_map(fn, mesh, in_specs, out_specs):

@@ -36,6 +36,7 @@ them to judge the tuned gains, not to tune them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -95,9 +96,12 @@ def _check_batch(q0, goal, chain):
     return q0, goal
 
 
-def _objective_impl(params, fixed, chain, q0, goal, plant_params, *, static):
-    """The scalar objective and its per-term means: the rollout's own differentiable scan
-    (:func:`dqjax.loop.run_objective`) with the objective's accumulators."""
+def _weighted_sums(params, fixed, chain, q0, goal, plant_params, weight, *, static):
+    """``(Σ_term w_term S_term, {term: S_term})`` with ``S_term = Σ_trials weight · term``: the
+    rollout's own differentiable scan (:func:`dqjax.loop.run_objective`) with the objective's
+    accumulators, summed over the trials with a per-trial ``weight`` (1, or 0 for the rows that
+    pad a batch to a multiple of the device count). The objective is these sums over the weights'
+    sum (:func:`_mean_objective`): one formula, on one device or sharded over several."""
     controller, plant, dt, steps, chunk, weights, backend, solve = static
     gains = {**fixed, **to_gains(params)}
     gains = {k: jnp.asarray(v, q0.dtype) for k, v in gains.items()}
@@ -118,9 +122,41 @@ def _objective_impl(params, fixed, chain, q0, goal, plant_params, *, static):
         chunk=chunk,
         solve=solve,
     )
-    means = {k: jnp.mean(v) for k, v in terms.items()}
-    total = sum(getattr(weights, k) * means[k] for k in TERMS if getattr(weights, k))
-    return jnp.asarray(total, q0.dtype), means
+    sums = {k: jnp.sum(v if weight is None else weight * v) for k, v in terms.items()}
+    total = sum(getattr(weights, k) * sums[k] for k in TERMS if getattr(weights, k))
+    return jnp.asarray(total, q0.dtype), sums
+
+
+def _mean_objective(
+    params, fixed, chain, q0, goal, plant_params, weight, *, static, with_grad, axis=None
+):
+    """The objective (the weighted mean over trials), its per-term means and (``with_grad``) its
+    gradient with respect to ``params``. With ``axis`` (inside ``shard_map``) the trials are this
+    device's shard: sums, weights and gradients are added over the devices (``psum``), so the
+    result is the mean over every trial of the batch."""
+    n = jnp.asarray(q0.shape[0], q0.dtype) if weight is None else jnp.sum(weight)
+    if with_grad:
+        (total, sums), grads = jax.value_and_grad(_weighted_sums, has_aux=True)(
+            params, fixed, chain, q0, goal, plant_params, weight, static=static
+        )
+    else:
+        total, sums = _weighted_sums(
+            params, fixed, chain, q0, goal, plant_params, weight, static=static
+        )
+        grads = None
+    if axis is not None:
+        n, total, sums, grads = jax.lax.psum((n, total, sums, grads), axis)
+    means = {k: v / n for k, v in sums.items()}
+    grads = None if grads is None else jax.tree.map(lambda g: g / n, grads)
+    return total / n, means, grads
+
+
+def _objective_impl(params, fixed, chain, q0, goal, plant_params, *, static):
+    """The scalar objective and its per-term means (one device)."""
+    total, means, _ = _mean_objective(
+        params, fixed, chain, q0, goal, plant_params, None, static=static, with_grad=False
+    )
+    return total, means
 
 
 # Module-level jitted functions: a second call with the same configuration (and new gains, trials
@@ -130,6 +166,53 @@ _objective_jit = jax.jit(_objective_impl, static_argnames=("static",))
 _value_and_grad_jit = jax.jit(
     jax.value_and_grad(_objective_impl, has_aux=True), static_argnames=("static",)
 )
+
+
+@functools.partial(jax.jit, static_argnames=("static", "devices", "with_grad"))
+def _sharded(params, fixed, chain, q0, goal, plant_params, weight, *, static, devices, with_grad):
+    """:func:`_mean_objective` with the trials sharded over ``devices`` (a 1-D mesh, one shard
+    per device, as :func:`dqjax.parallel.split_over_devices` shards a rollout); everything else
+    replicated. The only communication is the final sum of the shards' sums and gradients."""
+    from dqjax.parallel import shard_map_batch  # noqa: PLC0415
+
+    def local(params, fixed, chain, q0, goal, plant_params, weight):
+        return _mean_objective(
+            params, fixed, chain, q0, goal, plant_params, weight, static=static,
+            with_grad=with_grad, axis="batch",
+        )  # fmt: skip
+
+    args = (params, fixed, chain, q0, goal, plant_params, weight)
+    batch = (False, False, False, True, True, False, True)
+    return shard_map_batch(local, devices, batch)(*args)
+
+
+def _run(args, static, devices, with_grad: bool):
+    """``(objective, term means, gradient or None)`` of the resolved arguments: sharded over
+    ``devices`` (``dqjax.parallel.batch_devices``) when there are several and at least as many
+    trials, the batch padded to a multiple of their count with rows of weight 0."""
+    from dqjax.parallel import batch_devices, is_traced  # noqa: PLC0415
+
+    params, fixed, chain, q0, goal, plant_params = args
+    found = batch_devices(devices)
+    size = q0.shape[0]
+    if len(found) < 2 or size < len(found) or is_traced(args):  # traced: in the caller's transform
+        if with_grad:
+            (total, means), grads = _value_and_grad_jit(*args, static=static)
+            return total, means, grads
+        total, means = _objective_jit(*args, static=static)
+        return total, means, None
+    k = len(found)
+    padded = -(-size // k) * k
+    weight = jnp.concatenate([jnp.ones(size, q0.dtype), jnp.zeros(padded - size, q0.dtype)])
+
+    def pad(x):
+        tail = jnp.broadcast_to(x[-1:], (padded - size, *x.shape[1:]))
+        return jnp.concatenate([x, tail]) if padded != size else x
+
+    return _sharded(
+        params, fixed, chain, pad(q0), pad(goal), plant_params, weight, static=static,
+        devices=tuple(found), with_grad=with_grad,
+    )  # fmt: skip
 
 
 def _resolve(
@@ -185,6 +268,7 @@ def objective(
     backend: str = "dq",
     return_terms: bool = False,
     solve=None,
+    devices=None,
 ):
     """Tuning objective of a batch of trials, differentiable with respect to ``params``.
 
@@ -206,6 +290,10 @@ def objective(
         chunk: iterations per rematerialised chunk (default ``≈ √steps``).
         weights: the :class:`Objective`.
         return_terms: also return the dict of per-term means.
+        devices: the local devices the trials are sharded over (default: every local device;
+            a number ``N``: the first ``N``; :func:`dqjax.parallel.batch_devices`): each device
+            sums its shard, the sums are added once at the end. The value does not depend on it
+            (to float rounding: the order of the sum).
 
     Returns:
         The scalar objective ``Σ_term weight · mean_trials(term)`` (and the terms).
@@ -214,7 +302,7 @@ def objective(
         params, chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt,
         weights, backend, solve,
     )  # fmt: skip
-    total, means = _objective_jit(*args, static=static)
+    total, means, _ = _run(args, static, devices, with_grad=False)
     return (total, means) if return_terms else total
 
 
@@ -234,17 +322,21 @@ def value_and_grad(
     weights: Objective = Objective(),
     backend: str = "dq",
     solve=None,
+    devices=None,
 ):
     """``(objective, gradient with respect to params)`` with the arguments of :func:`objective`.
 
     Uses one compiled function per configuration (cached), the one :func:`tune` calls; equal to
-    ``jax.value_and_grad(objective)`` (which compiles a separate, differentiated copy).
+    ``jax.value_and_grad(objective)`` (which compiles a separate, differentiated copy). With
+    several devices the gradient is averaged over trials sharded as in :func:`objective`: each
+    device differentiates the sum over its shard, and the sums are added (no communication
+    inside the rollout).
     """
     args, static = _resolve(
         params, chain, controller, q0, goal, fixed_gains, plant, plant_options, steps, chunk, dt,
         weights, backend, solve,
     )  # fmt: skip
-    (total, _), grads = _value_and_grad_jit(*args, static=static)
+    total, _, grads = _run(args, static, devices, with_grad=True)
     return total, grads
 
 
@@ -305,6 +397,7 @@ def tune(
     progress: bool = True,
     callback: Callable[[int, dict], None] | None = None,
     solve=None,
+    devices=None,
 ) -> TuneResult:
     """Tune a controller's gains by gradient descent on :func:`objective` over random trials.
 
@@ -321,6 +414,8 @@ def tune(
             them and remove the bound's purpose; name them here to tune them anyway).
         initial_gains: starting values (default: the controller's defaults).
         sampler: ``sampler(chain, key, n) -> Trials`` (with ``q0``, ``goal``, ``valid``).
+        devices: the local devices each mini-batch is sharded over (default: all; the gradient
+            is the average over the whole mini-batch either way, :func:`value_and_grad`).
         Other arguments as for :func:`objective`.
     """
     import optax
@@ -363,6 +458,7 @@ def tune(
         weights=weights,
         backend=backend,
         solve=solve,
+        devices=devices,
     )
 
     def loss_and_grad(p, q0, goal):

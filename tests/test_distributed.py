@@ -159,3 +159,54 @@ def test_a_sweep_sharded_over_four_devices_equals_one_device(tmp_path):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     assert json.loads(res.stdout.strip().splitlines()[-1])["rows"] == 7 * 6
+
+
+_TUNING = textwrap.dedent(
+    """
+    import json
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from dqjax import tuning
+    from dqjax.kinematics import forward_kinematics, panda, sample_configurations
+    from dqjax.kinematics.solve import PAPER_SOLVE
+    assert len(jax.devices()) == 4
+    chain = panda()
+    k0, k1 = jax.random.split(jax.random.PRNGKey(2))
+    q0 = sample_configurations(chain, k0, (6,), 0.3, dtype=np.float64)  # 6: padded to 8
+    goal = forward_kinematics(chain, sample_configurations(chain, k1, (6,), 0.3, np.float64))
+    params = tuning.to_params({"k_r": 2.0, "k_t": 1.5})
+    weights = tuning.Objective(integrated_error=1.0, screw_deviation=10.0, joint_travel=0.1)
+    # the paper's solve and the ideal plant: the smallest gradient program to compile
+    common = dict(plant="ideal", steps=40, dt=0.01, weights=weights, solve=PAPER_SOLVE)
+    out = {}
+    for devices in (1, 4):
+        value, grads = tuning.value_and_grad(
+            params, chain, "proportional", q0, goal, devices=devices, **common
+        )
+        total, terms = tuning.objective(
+            params, chain, "proportional", q0, goal, devices=devices, return_terms=True, **common
+        )
+        out[devices] = {"value": float(value), "total": float(total),
+                        "grads": {k: float(v) for k, v in grads.items()},
+                        "terms": {k: float(v) for k, v in terms.items()}}
+    print(json.dumps(out))
+    """
+)
+
+
+def test_tuning_gradient_is_averaged_over_trials_sharded_over_four_devices(tmp_path):
+    """The objective and its gradient over 6 trials sharded over four devices (padded to 8 with
+    rows of weight 0) equal the single-device ones (float64, to summation-order rounding)."""
+    env = _env(tmp_path / "cache", XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env["DQJAX_CACHE_DIR"] = "off"
+    res = subprocess.run([sys.executable, "-c", _TUNING], env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    one, four = out["1"], out["4"]
+    assert one["value"] == pytest.approx(one["total"], rel=1e-12)
+    assert four["value"] == pytest.approx(one["value"], rel=1e-10)
+    for name, g in one["grads"].items():
+        assert g != 0 and four["grads"][name] == pytest.approx(g, rel=1e-9, abs=1e-14), name
+    for name, t in one["terms"].items():
+        assert four["terms"][name] == pytest.approx(t, rel=1e-10, abs=1e-15), name
