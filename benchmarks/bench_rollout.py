@@ -6,6 +6,11 @@ J_g conversion (decoupled), damped solve, plant integration and every metric acc
     python benchmarks/bench_rollout.py                       # CPU defaults: batch 4096, float32
     python benchmarks/bench_rollout.py --batch 1048576 --steps 200 --mjx-batch 65536   # GPU
     python benchmarks/bench_rollout.py --backends dq --controllers proportional --unroll 1 2 4
+    python benchmarks/bench_rollout.py --backends dq --controllers proportional decoupled mixed
+
+``mixed`` is every registered controller in one program, rows interleaved (as a sweep runs them:
+each row's law selected from all of them); beside the single laws it gives the per-step cost of
+running controllers as data.
 
 On CPU the "dq" rows come twice: one process using every core as a device (``rollout`` splits the
 batch over them), and ``--processes`` worker processes each pinned to one core
@@ -60,11 +65,25 @@ def _loop_kwargs(loop: str) -> dict:
     return {"plant": "ideal", "solve": PAPER_SOLVE}
 
 
+def _laws(controller: str, batch: int) -> tuple:
+    """``(controller argument, controller_index)`` of a row: ``"mixed"`` is every registered law
+    in one program, rows interleaved (``dqjax.rollout`` with several controllers, as a sweep runs
+    them), to compare its per-step cost with a single law's."""
+    if controller != "mixed":
+        return controller, None
+    from dqjax.controllers import CONTROLLERS
+
+    laws = tuple(CONTROLLERS)
+    return laws, np.arange(batch) % len(laws)
+
+
 def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop="default"):
     R = importlib.import_module("dqjax.loop")
 
     q0, goal = _trials(chain, batch, dtype)
     kw = dict(steps=steps, backend=backend, unroll=unroll, **_loop_kwargs(loop))
+    name = controller
+    controller, kw["controller_index"] = _laws(controller, batch)
     t0 = time.perf_counter()
     out = R.rollout(chain, controller, {"k_r": 1.0, "k_t": 1.0}, q0, goal, **kw)
     jax.block_until_ready(out.metrics)
@@ -78,7 +97,7 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop
         times.append(time.perf_counter() - t0)
     run = float(np.median(times))
     return {
-        "controller": controller,
+        "controller": name,
         "backend": backend,
         "batch": batch,
         "steps": steps,
@@ -105,10 +124,12 @@ def _proc_prepare(controller, batch, steps, dtype, worker, n_workers, loop):
     chain = panda()
     q0, goal = _trials(chain, batch, jnp.dtype(dtype))
     share = slice(worker * batch // n_workers, (worker + 1) * batch // n_workers)
-    _SHARD.update(chain=chain, q0=q0[share], goal=goal[share], kw=_loop_kwargs(loop))
+    laws, index = _laws(controller, batch)
+    kw = dict(_loop_kwargs(loop), controller_index=None if index is None else index[share])
+    _SHARD.update(chain=chain, q0=q0[share], goal=goal[share], kw=kw, laws=laws)
     t0 = time.perf_counter()
     out = R.rollout(
-        chain, controller, {"k_r": 1.0, "k_t": 1.0}, _SHARD["q0"], _SHARD["goal"], steps=steps,
+        chain, laws, {"k_r": 1.0, "k_t": 1.0}, _SHARD["q0"], _SHARD["goal"], steps=steps,
         **_SHARD["kw"],
     )  # fmt: skip
     jax.block_until_ready(out.metrics)
@@ -126,7 +147,7 @@ def _proc_timed(controller, steps, repeats, t_start):
         gains = {"k_r": 1.0 + 0.1 * (i + 1), "k_t": 1.0}
         t0 = time.perf_counter()
         out = R.rollout(
-            _SHARD["chain"], controller, gains, _SHARD["q0"], _SHARD["goal"], steps=steps,
+            _SHARD["chain"], _SHARD["laws"], gains, _SHARD["q0"], _SHARD["goal"], steps=steps,
             **_SHARD["kw"],
         )  # fmt: skip
         jax.block_until_ready(out.metrics)
@@ -170,10 +191,12 @@ def compile_time(chain, controller, dtype):
     from dqjax import defaults
 
     q0, goal = _trials(chain, 4096, dtype)
+    laws, index = _laws(controller, 4096)
     prep = R._prepare(
-        chain, controller, None, q0, goal, plant="ideal", plant_options=None, dt=defaults.DT,
+        chain, laws, None, q0, goal, plant="ideal", plant_options=None, dt=defaults.DT,
         steps=2000, record_every=None, tolerance=(1e-3, 1e-3), damping=1e-3, backend="dq",
         goal_tolerance=None, unroll=1, objective=None, fusion_boundaries=True,
+        controller_index=index,
     )  # fmt: skip
     t0 = time.perf_counter()
     lowered = R._core_jit.lower(chain, *prep.args, static=prep.static)

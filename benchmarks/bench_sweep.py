@@ -71,6 +71,8 @@ JOBS = {
 def _child(spec: dict) -> None:
     """Run one job with its phases timed; write them to ``spec["result"]``."""
     t_main = time.time()
+    if spec.get("core") is not None:  # before JAX starts: its CPU thread pool follows the mask
+        os.sched_setaffinity(0, {spec["core"]})
     import threading  # noqa: PLC0415
 
     import jax  # noqa: PLC0415
@@ -165,25 +167,57 @@ def _sizes(args: list[str]) -> dict:
     }
 
 
-def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False) -> dict:
-    """One job in a fresh process (the dqjax of the checkout ``root``); its phases (s)."""
+def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, processes=1) -> dict:
+    """One job in fresh processes (the dqjax of the checkout ``root``); the phases (s) of process
+    0. With ``processes > 1`` the job runs as that many processes of one ``jax.distributed``
+    sweep on this host (``--coordinator 127.0.0.1:PORT``), each pinned to one core on a CPU (one
+    CPU device each), or given one GPU (``CUDA_VISIBLE_DEVICES``) with ``--device gpu``; the
+    wall time is to the last one's exit."""
+    import socket  # noqa: PLC0415
+
     with tempfile.TemporaryDirectory() as tmp:
-        result = Path(tmp) / "result.json"
-        spec = {"args": job_args, "out": str(out_dir), "result": str(result), "no_ahead": no_ahead}
         env = {
             **os.environ,
             **env_extra,
             "PYTHONPATH": f"{root}:{os.environ.get('PYTHONPATH', '')}",
         }
+        procs, results = [], []
+        on_gpu = "gpu" in job_args[job_args.index("--device") + 1 :][:1]
+        if processes > 1:
+            with socket.socket() as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = sock.getsockname()[1]
+            cores = sorted(os.sched_getaffinity(0))
         t_spawn = time.time()
-        proc = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
-            env=env, capture_output=True, text=True,
-        )  # fmt: skip
+        for i in range(processes):
+            result = Path(tmp) / f"result-{i}.json"
+            args, penv = list(job_args), dict(env)
+            spec = {"out": str(out_dir), "result": str(result), "no_ahead": no_ahead, "core": None}
+            if processes > 1:
+                args += ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes)]
+                args += ["--process-id", str(i)]
+                if on_gpu:
+                    penv["CUDA_VISIBLE_DEVICES"] = str(i)
+                else:
+                    spec["core"] = cores[i % len(cores)]
+                    penv["DQJAX_CPU_DEVICES"] = "1"
+            spec["args"] = args
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
+                    env=penv,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )  # fmt: skip
+            )
+            results.append(result)
+        errors = [p.communicate()[1] for p in procs]
         t_exit = time.time()
-        if proc.returncode != 0 or not result.is_file():
-            raise RuntimeError(f"{label} run failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
-        r = json.loads(result.read_text())
+        for p, result, err in zip(procs, results, errors, strict=True):
+            if p.returncode != 0 or not result.is_file():
+                raise RuntimeError(f"{label} run failed ({p.returncode}):\n{err[-4000:]}")
+        r = json.loads(results[0].read_text())
     ph, cp = r["phases"], r["compiles"]
     # The compile-ahead thread (its programs: rollout, descriptors, failure causes) overlaps the
     # sampling; only the wait for it after the sampling adds to the wall time, counted as
@@ -245,6 +279,13 @@ def main(argv=None) -> None:
     p.add_argument("--out", help="JSON path (default benchmarks/results/sweep_<job>_<device>.json)")
     p.add_argument("--notes", default="", help="free text stored in the JSON (machine load etc.)")
     p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="run the job as P processes of one jax.distributed sweep on this host (CPU: each "
+        "pinned to a core; GPU: one card each)",
+    )
+    p.add_argument(
         "--no-compile-ahead",
         action="store_true",
         help="the sweep does not compile its chunk programs while sampling (A/B measurement)",
@@ -274,7 +315,11 @@ def main(argv=None) -> None:
             if label not in ("cold", "prime", "warm"):
                 raise SystemExit(f"--runs: unknown run {label!r}")
             load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-            row = _run(job_args, env, Path(tmp) / "out", label, args.root, args.no_compile_ahead)
+            row = _run(
+                job_args, env, Path(tmp) / "out", label, args.root, args.no_compile_ahead,
+                args.processes,
+            )  # fmt: skip
+            row["processes"] = args.processes
             row["load_average_1min_before"] = load
             rows.append(row)
             print(_line(row), flush=True)
@@ -304,7 +349,9 @@ def main(argv=None) -> None:
         "compile_ahead": not args.no_compile_ahead,
     }
     tag = "gpu" if "gpu" in device.lower() or "cuda" in device.lower() else "cpu"
-    out = Path(args.out) if args.out else HERE / "results" / f"sweep_{args.job}_{tag}.json"
+    suffix = f"_{args.processes}proc" if args.processes > 1 else ""
+    default = HERE / "results" / f"sweep_{args.job}_{tag}{suffix}.json"
+    out = Path(args.out) if args.out else default
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(record, indent=2) + "\n")
     print(f"wrote {out}")
