@@ -402,12 +402,16 @@ def _chunk_metrics(
     model, laws, rows, q0, goal, run_kwargs, compile_only: bool = False
 ) -> dict[str, np.ndarray] | None:
     """Metrics of one batch's rollout as numpy arrays: ``rows`` holds the batch's per-row gains,
-    law index and plant parameters (:func:`_run_chunks`). ``compile_only``: compile, return
-    ``None``."""
+    law index and plant parameters (:func:`_run_chunks`); ``run_kwargs["plant"]`` is the plant's
+    ``(name, static options)`` (picklable, for worker processes; the rollout builds the same
+    plant from them). ``compile_only``: compile, return ``None``."""
     gains, law, plant_params = rows
+    kwargs = dict(run_kwargs)
+    name, static = kwargs.pop("plant")
     res = rollout(
         model, laws, gains, q0, goal, controller_index=law if len(laws) > 1 else None,
-        plant_options=plant_params, compile_only=compile_only, **run_kwargs,
+        plant=name, plant_options={**static, **plant_params}, compile_only=compile_only,
+        **kwargs,
     )  # fmt: skip
     if res is None:
         return None
@@ -670,7 +674,7 @@ def evaluate(
                 for j, i in keys
             ]  # fmt: skip
             size = int(chunk_size) if pad else min(int(chunk_size), len(rows) * n)
-            kw = dict(run_kwargs, plant=plant_obj)
+            kw = dict(run_kwargs, plant=(plant_obj.name, dict(plant_obj.options)))
             m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool, compile_only)
             if m is None:
                 continue
