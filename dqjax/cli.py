@@ -255,7 +255,8 @@ def jax_context(device: str, dtype: str = "float32") -> contextlib.ExitStack:
     stack = contextlib.ExitStack()
     if device != "auto":
         try:
-            devices = jax.devices("gpu" if device == "gpu" else "cpu")
+            # local: in a sweep of several processes the first global device is process 0's
+            devices = jax.local_devices(backend="gpu" if device == "gpu" else "cpu")
         except RuntimeError:
             devices = []
         if not devices:

@@ -69,7 +69,7 @@ def use_cpu_cores(n: int | None = None, *, warn: bool = True) -> int:
     if want < 1:
         raise InputError(f"n must be a positive number of CPU devices, got {n!r}")
     if xla_bridge.backends_are_initialized():
-        have = len(jax.devices("cpu"))
+        have = len(jax.local_devices(backend="cpu"))
         if have != want and warn:
             warnings.warn(
                 f"use_cpu_cores({want}) called after JAX started with {have} CPU device(s); "

@@ -23,7 +23,7 @@ ROOT = TESTS.parent
 SWEEP = [
     "sweep", "--trials", "10", "--chunk-size", "3", "--goal", "configuration",
     "--controllers", "proportional,decoupled", "--gain", "k_all=1,2", "--duration", "0.02",
-    "--no-progress", "--no-figures",
+    "--device", "cpu", "--no-progress", "--no-figures",
 ]  # fmt: skip
 # 4 chunks (3, 3, 3, 1 trials) of 4 settings: process 0 computes chunks 0 and 2, process 1
 # chunks 1 and 3.
