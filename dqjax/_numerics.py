@@ -8,6 +8,7 @@ branches on array values and no global masks.
 from __future__ import annotations
 
 import contextlib
+import threading
 from typing import Any
 
 import jax
@@ -153,7 +154,7 @@ def materialize(tree):
     floats (structural values) pass unchanged. Values and derivatives are those of the identity
     (custom JVP). See ``docs/performance.md``.
     """
-    if not _ENABLED[0]:
+    if not _ENABLED.enabled:
         return tree
     leaves, treedef = jax.tree.flatten(tree)
     where = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array)]
@@ -165,9 +166,16 @@ def materialize(tree):
     return jax.tree.unflatten(treedef, leaves)
 
 
-# Set only while a program is traced, from a static argument of that program (the closed loop's
-# StepConfig), so the choice is part of the compiled program's key; never set between traces.
-_ENABLED = [True]
+class _Boundaries(threading.local):
+    """Set only while a program is traced, from a static argument of that program (the closed
+    loop's StepConfig), so the choice is part of the compiled program's key; never set between
+    traces. Per thread: a program traced in another thread at the same time (``dqjax sweep``
+    compiles its rollout while it samples the trials) has its own."""
+
+    enabled = True
+
+
+_ENABLED = _Boundaries()
 
 
 @contextlib.contextmanager
@@ -180,12 +188,12 @@ def fusion_boundaries(enabled: bool):
     compiled program must not depend on state that is not part of its key. The differentiable
     configuration of the loop traces without boundaries: they cost compile time in a gradient and
     its joints run as a loop anyway."""
-    previous = _ENABLED[0]
-    _ENABLED[0] = bool(enabled)
+    previous = _ENABLED.enabled
+    _ENABLED.enabled = bool(enabled)
     try:
         yield
     finally:
-        _ENABLED[0] = previous
+        _ENABLED.enabled = previous
 
 
 @jax.custom_jvp
@@ -439,3 +447,24 @@ def _atan2_q1_jvp(primals, tangents):
     r2 = x * x + y * y
     scale = jnp.where(r2 > 0, 1.0 / jnp.where(r2 > 0, r2, 1.0), 0.0)
     return atan2_q1(y, x), (x * dy - y * dx) * scale
+
+
+def in_blocks(fn, block: int, *arrays):
+    """``fn(*arrays)`` computed on blocks of ``block`` rows (leading axis), the last one padded
+    by repeating its last row, and the results cut back and joined as numpy arrays (a pytree
+    like ``fn``'s output).
+
+    For functions whose rows are independent (a trial's numbers never depend on the others):
+    every call then has one shape, so a jitted ``fn`` compiles once however many rows a caller
+    has (a sweep's last, shorter chunk; a sampler's varying number of retries)."""
+    arrays = [np.asarray(a) for a in arrays]
+    rows = arrays[0].shape[0]
+    if rows == 0:
+        raise InputError("in_blocks: no rows")
+    parts = []
+    for start in range(0, rows, block):
+        idx = np.minimum(np.arange(start, start + block), rows - 1)
+        out = fn(*(a[idx] for a in arrays))
+        keep = min(block, rows - start)
+        parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)

@@ -124,6 +124,9 @@ class SweepConfig:
         workers: worker processes on CPU, each pinned to one core (``dqjax.parallel.CoreWorkers``);
             ``0`` (default) picks one per core on CPU and none (the calling process) on GPU.
             Does not change the numbers.
+        devices: the local devices each chunk's trials are sharded over: ``"all"`` (default)
+            or a number ``N`` (the first ``N``; ``dqjax.parallel.batch_devices``). Does not
+            change the numbers.
         out: output folder; does not change the numbers.
     """
 
@@ -158,6 +161,7 @@ class SweepConfig:
     chunk_size: int = 1000
     device: str = "auto"
     workers: int = 0
+    devices: str = "all"
     out: str = "runs/sweep"
 
     @property
@@ -172,7 +176,7 @@ class SweepConfig:
 
 FIELDS = tuple(f.name for f in dataclasses.fields(SweepConfig))
 # Settings that do not change the numbers: a resumed sweep may change them.
-NON_IDENTITY = ("device", "workers", "out")
+NON_IDENTITY = ("device", "workers", "devices", "out")
 
 
 def _number(value: Any, name: str, *, integer: bool = False) -> float | int:
@@ -260,6 +264,8 @@ def from_mapping(values: Mapping[str, Any], base: SweepConfig | None = None) -> 
             kw[key] = _range(value, key)
         elif key in ("trials", "seed", "chunk_size", "workers"):
             kw[key] = _number(value, key, integer=True)
+        elif key == "devices":
+            kw[key] = str(value).strip().lower()
         elif key in (
             "plant",
             "goal",
@@ -432,6 +438,8 @@ def validate(cfg: SweepConfig) -> None:
             raise ConfigError(f"{name}: expected {expected}, got {_show(getattr(cfg, name))}")
     if not str(cfg.out).strip():
         raise ConfigError("out: expected an output folder")
+    if cfg.devices != "all" and not (str(cfg.devices).isdigit() and int(cfg.devices) >= 1):
+        raise ConfigError(f"devices: expected 'all' or a positive number, got {cfg.devices!r}")
     steps = round(cfg.duration / cfg.dt)  # finite: both times are within TIME_RANGE
     if steps > MAX_STEPS:
         raise ConfigError(
@@ -478,8 +486,8 @@ def estimate(cfg: SweepConfig, memory: int | None = None) -> dict[str, Any]:
     """Size and memory estimate of the sweep ``cfg`` (a validated config).
 
     Keys: ``steps`` (per trial), ``settings`` (controller × gain settings), ``trial_steps``
-    (trials × settings × steps), ``rows`` (rows of the result table), ``chunk_rows`` (the largest
-    rollout batch: chunk trials × the settings of the controller with the most), ``workers``
+    (trials × settings × steps), ``rows`` (rows of the result table), ``chunk_rows`` (the
+    rollout batch: chunk trials × every setting, one batch per chunk), ``workers``
     (processes computing chunks at once), and bytes: ``sampler_bytes`` (drawing the trials),
     ``trials_bytes`` (the drawn trials, kept in the parent and in every worker), ``chunk_bytes``
     (the chunks computed at once), ``table_bytes`` (the result table), ``peak_bytes`` =
@@ -491,7 +499,7 @@ def estimate(cfg: SweepConfig, memory: int | None = None) -> dict[str, Any]:
     counts = count_settings(cfg)
     n_settings = max(1, sum(counts.values()))
     width = min(cfg.chunk_size, cfg.trials)
-    widest = max(counts.values(), default=1)
+    widest = n_settings  # a chunk is one batch of every controller and setting
     trial_steps = cfg.trials * n_settings * cfg.steps
     workers = cfg.workers
     if workers == 0:  # automatic: one per core on the CPU for large sweeps (dqjax.sweep)
@@ -614,7 +622,8 @@ def to_dict(cfg: SweepConfig) -> dict[str, Any]:
 
 
 def identity(cfg: SweepConfig) -> dict[str, Any]:
-    """The settings that decide the numbers (everything but device, workers and output folder)."""
+    """The settings that decide the numbers (everything but device, workers, devices and output
+    folder)."""
     d = to_dict(cfg)
     for key in NON_IDENTITY:
         d.pop(key)

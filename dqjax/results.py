@@ -18,6 +18,7 @@ of a group — invalid (unreachable) and diverged trials are failures, counted i
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import math
 import statistics
@@ -32,7 +33,8 @@ import numpy as np
 import pandas as pd
 
 from dqjax import defaults, dq
-from dqjax.controllers import CONTROLLERS, Controller, get_controller
+from dqjax._numerics import in_blocks
+from dqjax.controllers import CONTROLLERS, Controller, gain_table, get_controller
 from dqjax.errors import InputError, InputTypeError
 from dqjax.loop import metric_names, rollout, split_plant_options
 
@@ -249,33 +251,44 @@ def _plant_columns(model, name: str, options: Mapping[str, Any]) -> dict[str, An
 # ----------------------------------------------------------------------------- evaluation
 
 
-def _descriptors(model, trials, dtype) -> dict[str, np.ndarray]:
-    from dqjax.kinematics import forward_kinematics
-
-    q0 = jnp.asarray(trials.q0, dtype)
-    goal = jnp.asarray(trials.goal, dtype)
+def _descriptors(model, trials, dtype, block: int | None = None) -> dict[str, np.ndarray]:
+    """The per-trial descriptor columns. The geometry (initial error screw, distance, axis
+    distance, pitch, bulge) is one jitted program run on blocks of ``block`` trials (default:
+    all at once; ``dqjax._numerics.in_blocks``), so a sweep's chunks share one compilation."""
+    q0 = np.asarray(trials.q0, dtype)
+    goal = np.asarray(trials.goal, dtype)
     goal_final = goal[..., -1, :] if goal.ndim == 3 else goal
-    pose0 = forward_kinematics(model, q0)
-    sp = dq.screw_parameters(dq.error(goal_final, pose0))
-    dist = jnp.linalg.norm(dq.translation(goal_final) - dq.translation(pose0), axis=-1)
     n = q0.shape[0]
+    geometry = in_blocks(functools.partial(_trial_geometry, model), block or n, q0, goal_final)
     cols: dict[str, np.ndarray] = {
         "kind": np.full(n, str(getattr(trials, "kind", ""))),
         "valid": np.asarray(getattr(trials, "valid", np.ones(n, bool)), bool),
         "reason": np.asarray(getattr(trials, "reason", np.zeros(n, np.int32)), np.int32),
     }
-    q0_np = np.asarray(q0)
-    for i in range(q0_np.shape[-1]):
-        cols[f"q0_{i + 1}"] = q0_np[:, i]
-    cols["theta_0"] = np.asarray(sp.theta)
-    cols["d_0"] = np.asarray(sp.d)
-    cols["dist_0"] = np.asarray(dist)
-    cols.update({k: np.asarray(v) for k, v in _screw_descriptors(pose0, goal_final, sp).items()})
+    for i in range(q0.shape[-1]):
+        cols[f"q0_{i + 1}"] = q0[:, i]
+    cols.update({k: geometry[k] for k in DESCRIPTOR_GEOMETRY})
     for k, v in dict(getattr(trials, "info", {}) or {}).items():
         v = np.asarray(v)
         if v.shape == (n,):
             cols[f"trial_{k}"] = v
     return cols
+
+
+DESCRIPTOR_GEOMETRY = ("theta_0", "d_0", "dist_0", "axis_distance", "pitch", "screw_bulge")
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _trial_geometry(model, q0, goal_final) -> dict:
+    """The initial error screw ``q̂_d ∘ q̂_0*`` of the trials and its geometry
+    (:func:`_screw_descriptors`)."""
+    from dqjax.kinematics import forward_kinematics  # noqa: PLC0415
+
+    pose0 = forward_kinematics(model, q0)
+    sp = dq.screw_parameters(dq.error(goal_final, pose0))
+    dist = jnp.linalg.norm(dq.translation(goal_final) - dq.translation(pose0), axis=-1)
+    return {"theta_0": sp.theta, "d_0": sp.d, "dist_0": dist,
+            **_screw_descriptors(pose0, goal_final, sp)}  # fmt: skip
 
 
 BULGE_SAMPLES = 64
@@ -320,7 +333,7 @@ def _per_bulge(table: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
-def failure_causes(model, table: pd.DataFrame) -> pd.DataFrame:
+def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.DataFrame:
     """Add ``sigma_min_final``, ``limit_margin_final`` and ``failure`` to a table, decided from
     recorded facts of each trial, in this order (the first that applies):
 
@@ -333,15 +346,15 @@ def failure_causes(model, table: pd.DataFrame) -> pd.DataFrame:
        ``sigma_min_final`` is below :data:`SINGULAR_SIGMA` (e.g. the Panda's stretched elbow,
        q4 ≈ −0.47 rad with its offsets, σ_min ≈ 1e-3);
     6. ``timeout``: none of these: it was still on its way at the horizon.
-    """
-    from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
 
+    The Jacobians are computed in blocks of ``block`` rows (default: all at once), so that the
+    chunks of a sweep share one compiled program.
+    """
     n = int(model.n_joints)
     q = table[[f"final_q_{i + 1}" for i in range(n)]].to_numpy(float)
     finite = np.all(np.isfinite(q), axis=-1)  # a diverged trial may have none
     q_safe = np.where(finite[:, None], q, 0.0)
-    J = np.asarray(geometric_jacobian(model, jnp.asarray(q_safe, jnp.result_type(float))), float)
-    sigma = np.linalg.svd(J, compute_uv=False)[..., -1] if len(q) else np.zeros(0)
+    sigma = _sigma_min(model, q_safe, block or len(q)) if len(q) else np.zeros(0)
     lower, upper = np.asarray(model.lower, float), np.asarray(model.upper, float)
     margin = np.min(np.minimum(q_safe - lower, upper - q_safe), axis=-1) if len(q) else np.zeros(0)
     sigma, margin = np.where(finite, sigma, np.nan), np.where(finite, margin, np.nan)
@@ -354,6 +367,16 @@ def failure_causes(model, table: pd.DataFrame) -> pd.DataFrame:
         "timeout",
     )
     return table.assign(sigma_min_final=sigma, limit_margin_final=margin, failure=cause)
+
+
+def _sigma_min(model, q: np.ndarray, block: int) -> np.ndarray:
+    """``σ_min(J_g(q))`` of joint rows ``q (N, n)``: the Jacobians in blocks of ``block`` rows
+    (one compiled shape), their singular values in numpy."""
+    from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
+
+    q = np.asarray(q, jnp.result_type(float))
+    J = in_blocks(lambda x: geometric_jacobian(model, x), block, q)
+    return np.linalg.svd(np.asarray(J, float), compute_uv=False)[..., -1]
 
 
 def _as_trials(model, trials, seed):
@@ -375,9 +398,23 @@ def setting_label(gains: Mapping[str, float]) -> str:
     return " ".join(f"{k}={float(v):g}" for k, v in gains.items())
 
 
-def _chunk_metrics(model, ctrl, gains, q0, goal, run_kwargs) -> dict[str, np.ndarray]:
-    """Metrics of one chunk's rollout as numpy arrays."""
-    res = rollout(model, ctrl, gains, q0, goal, **run_kwargs)
+def _chunk_metrics(
+    model, laws, rows, q0, goal, run_kwargs, compile_only: bool = False
+) -> dict[str, np.ndarray] | None:
+    """Metrics of one batch's rollout as numpy arrays: ``rows`` holds the batch's per-row gains,
+    law index and plant parameters (:func:`_run_chunks`); ``run_kwargs["plant"]`` is the plant's
+    ``(name, static options)`` (picklable, for worker processes; the rollout builds the same
+    plant from them). ``compile_only``: compile, return ``None``."""
+    gains, law, plant_params = rows
+    kwargs = dict(run_kwargs)
+    name, static = kwargs.pop("plant")
+    res = rollout(
+        model, laws, gains, q0, goal, controller_index=law if len(laws) > 1 else None,
+        plant=name, plant_options={**static, **plant_params}, compile_only=compile_only,
+        **kwargs,
+    )  # fmt: skip
+    if res is None:
+        return None
     return {k: np.asarray(v) for k, v in res.metrics.items()}
 
 
@@ -393,19 +430,44 @@ def _worker_chunk_metrics(*args) -> dict[str, np.ndarray]:
     return _chunk_metrics(_WORKER_MODEL[0], *args)
 
 
+def _row_gains(gains: Mapping[str, float], union: Mapping[str, np.ndarray], law: int):
+    """A setting's gains completed with the defaults (for law ``law``) of every other gain of
+    the batch's laws (``dqjax.controllers.gain_table``)."""
+    return {name: float(gains.get(name, defaults_[law])) for name, defaults_ in union.items()}
+
+
+class _Setting(NamedTuple):
+    """One row group of a compiled batch: a law (index into the batch's laws), its complete
+    gains (every gain of the batch's laws: the law's own, the others' defaults) and the plant's
+    numeric parameters."""
+
+    law: int
+    gains: dict[str, float]
+    plant_params: dict[str, float]
+
+
 def _run_chunks(
-    model, ctrl, settings, q0, goal, size, run_kwargs, progress, pool=None
-) -> dict[str, np.ndarray]:
+    model, laws, settings, q0, goal, size, run_kwargs, progress, pool=None, compile_only=False
+) -> dict[str, np.ndarray] | None:
     """Run every (setting, trial) pair in batches of ``size`` rows (the last one padded with its
     last row, so every batch has one shape); returns metrics as ``(S·N,)`` arrays.
 
-    With ``pool`` (a :class:`dqjax.parallel.CoreWorkers` holding ``model``) the batches run in its
-    worker processes, as they become free."""
+    Every setting of the batch's laws and plant parameters shares one compiled program: the law
+    index, the gains and the plant's numbers are per-row data (``dqjax.rollout`` with several
+    controllers). With ``pool`` (a :class:`dqjax.parallel.CoreWorkers` holding ``model``) the
+    batches run in its worker processes, as they become free."""
     n = q0.shape[0]
     total = len(settings) * n
-    gain_rows = {
-        name: np.repeat(np.asarray([s[name] for s in settings], float), n)
-        for name in ctrl.gain_names
+    per_row = {
+        "law": np.repeat(np.asarray([s.law for s in settings], np.int32), n),
+        "gains": {
+            name: np.repeat(np.asarray([s.gains[name] for s in settings], float), n)
+            for name in settings[0].gains
+        },
+        "plant": {
+            name: np.repeat(np.asarray([s.plant_params[name] for s in settings], float), n)
+            for name in settings[0].plant_params
+        },
     }
     trial_rows = np.tile(np.arange(n), len(settings))
     dtype = q0.dtype
@@ -414,19 +476,22 @@ def _run_chunks(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(starts), desc=f"{ctrl.name}", leave=False)
+        bar = tqdm(total=len(starts), desc="rollouts", leave=False)
 
     def task(a):
         b = min(a + size, total)
         idx = np.arange(a, a + size)
         idx = np.where(idx < b, idx, b - 1)  # pad the last batch with its last row: no recompile
         rows = trial_rows[idx]
-        if pool is not None:  # numpy travels to the worker; the model is already there
-            g = {k: np.asarray(v[idx], dtype) for k, v in gain_rows.items()}
-            return (ctrl, g, np.asarray(q0[rows]), np.asarray(goal[rows]), run_kwargs)
-        g = {k: jnp.asarray(v[idx], dtype) for k, v in gain_rows.items()}
-        return (ctrl, g, q0[rows], goal[rows], run_kwargs)
+        batch = (
+            {k: np.asarray(v[idx], dtype) for k, v in per_row["gains"].items()},
+            per_row["law"][idx],
+            {k: np.asarray(v[idx], dtype) for k, v in per_row["plant"].items()},
+        )
+        return (laws, batch, q0[rows], goal[rows], run_kwargs)  # numpy, gathered on the host
 
+    if compile_only:  # every batch has the first one's shapes
+        return _chunk_metrics(model, *task(starts[0]), compile_only=True)
     done: dict[int, dict[str, np.ndarray]] = {}
     if pool is None:
         results = ((i, _chunk_metrics(model, *task(a))) for i, a in enumerate(starts))
@@ -439,6 +504,24 @@ def _run_chunks(
     if bar is not None:
         bar.close()
     return {k: np.concatenate([done[i][k] for i in range(len(starts))]) for k in done[0]}
+
+
+def _plant_groups(model, plants_) -> list[tuple[Any, list[int], list[dict[str, float]]]]:
+    """The plant specifications grouped by structure: ``(plant, spec indices, numeric
+    parameters of each)``. Plants that differ only in numbers (the lag's ``tau``) are one
+    compiled plant with per-row parameters; their name, flags and mode decide the program."""
+    groups: list[tuple[Any, list[int], list[dict[str, float]]]] = []
+    for j, (name, options) in enumerate(plants_):
+        plant, params = split_plant_options(model, name, dict(options))
+        numbers = {k: float(v) for k, v in params.items()}
+        for p, members, values in groups:
+            if p == plant:
+                members.append(j)
+                values.append(numbers)
+                break
+        else:
+            groups.append((plant, [j], [numbers]))
+    return groups
 
 
 def _settings_list(controllers, gains, settings) -> list[tuple[Controller, dict[str, float]]]:
@@ -487,7 +570,9 @@ def evaluate(
     trial_offset: int = 0,
     summary: bool = True,
     solve=None,
-) -> Results:
+    devices=None,
+    compile_only: bool = False,
+) -> Results | None:
     """Run ``trials`` for every controller × gain setting × plant and tabulate the metrics.
 
     Args:
@@ -505,9 +590,10 @@ def evaluate(
         dt, steps, tolerance, damping, backend, goal_tolerance, solve: as for
             :func:`dqjax.rollout` (``plant`` default ``"panda"``, ``solve`` default the flange
             frame with variable damping).
-        chunk_size: rows (trial × setting) per compiled batch; the last batch is padded, so one
-            compilation per controller and plant serves the whole evaluation (gain values never
-            recompile).
+        chunk_size: rows (trial × setting × plant) per compiled batch; the last batch is padded.
+            Every controller, gain setting and plant parameter of one plant structure runs in
+            the same batches (per-row data of one program), so one compilation per plant
+            structure serves the whole evaluation.
         pad: pad every batch to exactly ``chunk_size`` rows, even when there are fewer (so that
             repeated calls with fewer trials, such as a sweep's last chunk, reuse the program).
         seed: recorded in the ``seed`` column (and used to draw the trials when ``trials`` is a
@@ -522,6 +608,13 @@ def evaluate(
             The numbers do not depend on it.
         trial_offset: added to the ``trial`` column (a sweep's chunk starting at that trial).
         summary: compute the summary (``False``: ``Results.summary`` is ``None``).
+        devices: the local devices each batch's trials are sharded over (``None``/``"all"``:
+            every local device; a number ``N``: the first ``N``; see :func:`dqjax.rollout`).
+            Speed only. Worker processes (``workers > 1``) use one device each.
+        compile_only: compile the programs of this evaluation (rollouts, trial descriptors,
+            failure causes) into JAX's caches without running the rollouts, and return ``None``:
+            a later evaluation of the same sizes then compiles nothing (``dqjax sweep`` does
+            this while it samples its trials).
 
     Returns:
         :class:`Results` ``(table, summary)``; the table's columns are :func:`table_columns`.
@@ -532,10 +625,11 @@ def evaluate(
 
     solve = as_solve(solve)
     trials = _as_trials(model, trials, 0 if seed is None else seed)
-    q0 = jnp.asarray(trials.q0)
-    if not jnp.issubdtype(q0.dtype, jnp.floating):
+    # numpy on the host: batches are gathered from it without a program per batch shape
+    q0 = np.asarray(trials.q0)
+    if not np.issubdtype(q0.dtype, np.floating):
         q0 = q0.astype(jnp.result_type(float))
-    goal = jnp.asarray(trials.goal, q0.dtype)
+    goal = np.asarray(trials.goal, q0.dtype)
     n = q0.shape[0]
     pairs = _settings_list(controllers, gains, settings)
     plants_ = _plant_specs(plant, plant_options)
@@ -543,66 +637,87 @@ def evaluate(
     plant_names: list[str] = []
     for pc in plant_cols:
         plant_names += [k for k in pc if k not in plant_names]
-    desc = _descriptors(model, trials, q0.dtype)
+    # With ``pad`` every program of the evaluation runs on one shape: rollouts on ``chunk_size``
+    # rows, the trial descriptors on the trials those rows hold, the failure causes' Jacobians on
+    # ``chunk_size`` table rows (a sweep's chunks, its last one included, then compile once).
+    trial_block = max(1, int(chunk_size) // (len(pairs) * len(plants_))) if pad else None
+    desc = _descriptors(model, trials, q0.dtype, trial_block)
     seed_value = -1 if seed is None else int(seed)
     pool = _worker_pool(workers, model, q0.dtype)
-    # The settings of one controller run together (one compiled program per controller and plant).
-    by_ctrl: dict[str, list[int]] = {}
-    for i, (c, _) in enumerate(pairs):
-        by_ctrl.setdefault(c.name, []).append(i)
+    # One compiled program per plant structure: every controller, gain setting and plant
+    # parameter of it is per-row data of the same batches.
+    laws = tuple(dict.fromkeys(c for c, _ in pairs))
+    law_of = {c: i for i, c in enumerate(laws)}
+    union = gain_table(laws)
     frames: list[pd.DataFrame] = []
+    metrics_of: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    run_kwargs = dict(
+        dt=dt,
+        steps=steps,
+        tolerance=tolerance,
+        damping=damping,
+        backend=backend,
+        goal_tolerance=goal_tolerance,
+        solve=solve,
+    )
+    if pool is None:
+        run_kwargs["devices"] = devices
     with pool if pool is not None else contextlib.nullcontext():  # stops the workers
-        for (pname, popts), pcols in zip(plants_, plant_cols, strict=True):
-            run_kwargs = dict(
-                plant=pname,
-                plant_options=popts,
-                dt=dt,
-                steps=steps,
-                tolerance=tolerance,
-                damping=damping,
-                backend=backend,
-                goal_tolerance=goal_tolerance,
-                solve=solve,
-            )
-            metrics_of: dict[int, dict[str, np.ndarray]] = {}
-            for indices in by_ctrl.values():
-                ctrl = pairs[indices[0]][0]
-                gains_list = [pairs[i][1] for i in indices]
-                size = int(chunk_size) if pad else min(int(chunk_size), len(indices) * n)
-                m = _run_chunks(model, ctrl, gains_list, q0, goal, size, run_kwargs, progress, pool)
-                for j, i in enumerate(indices):
-                    metrics_of[i] = {k: v[j * n : (j + 1) * n] for k, v in m.items()}
-            for i, (c, g) in enumerate(pairs):
-                cols: dict[str, Any] = {
-                    "trial": np.arange(n) + int(trial_offset),
-                    "controller": np.full(n, c.name),
-                    "setting_index": np.full(n, i),
-                    "setting": np.full(n, setting_label(g)),
-                }
-                for name in GAIN_COLUMNS:
-                    cols[name] = np.full(n, float(g[name]) if name in g else np.nan)
-                cols["plant"] = np.full(n, pname)
-                for k in plant_names:
-                    v = pcols.get(k, _missing_like(next(pc[k] for pc in plant_cols if k in pc)))
-                    cols[k] = np.full(n, v)
-                cols.update(
-                    dt=np.full(n, float(dt)),
-                    steps=np.full(n, int(steps)),
-                    seed=np.full(n, seed_value),
-                    backend=np.full(n, backend),
-                    tol_pos=np.full(n, float(tolerance[0])),
-                    tol_rot=np.full(n, float(tolerance[1])),
-                    damping=np.full(n, float(damping)),
-                    solve_frame=np.full(n, solve.frame),
-                    damping_scheme=np.full(n, solve.damping),
-                    epsilon=np.full(n, float(solve.epsilon)),
-                    lambda2_max=np.full(n, float(solve.lambda2_max)),
+        for plant_obj, members, numbers in _plant_groups(model, plants_):
+            keys = [(j, i) for j in members for i in range(len(pairs))]
+            rows = [
+                _Setting(
+                    law=law_of[pairs[i][0]],
+                    gains=_row_gains(pairs[i][1], union, law_of[pairs[i][0]]),
+                    plant_params=numbers[members.index(j)],
                 )
-                cols.update(desc)
-                cols.update(metrics_of[i])
-                frames.append(pd.DataFrame(cols))
+                for j, i in keys
+            ]  # fmt: skip
+            size = int(chunk_size) if pad else min(int(chunk_size), len(rows) * n)
+            kw = dict(run_kwargs, plant=(plant_obj.name, dict(plant_obj.options)))
+            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool, compile_only)
+            if m is None:
+                continue
+            for r, key in enumerate(keys):
+                metrics_of[key] = {k: v[r * n : (r + 1) * n] for k, v in m.items()}
+    if compile_only:  # and the failure causes' Jacobians, on their block's shape
+        rows_total = n * len(pairs) * len(plants_)
+        _sigma_min(
+            model, np.zeros((1, int(model.n_joints))), int(chunk_size) if pad else rows_total
+        )
+        return None
+    for j, ((pname, _), pcols) in enumerate(zip(plants_, plant_cols, strict=True)):
+        for i, (c, g) in enumerate(pairs):
+            cols: dict[str, Any] = {
+                "trial": np.arange(n) + int(trial_offset),
+                "controller": np.full(n, c.name),
+                "setting_index": np.full(n, i),
+                "setting": np.full(n, setting_label(g)),
+            }
+            for name in GAIN_COLUMNS:
+                cols[name] = np.full(n, float(g[name]) if name in g else np.nan)
+            cols["plant"] = np.full(n, pname)
+            for k in plant_names:
+                v = pcols.get(k, _missing_like(next(pc[k] for pc in plant_cols if k in pc)))
+                cols[k] = np.full(n, v)
+            cols.update(
+                dt=np.full(n, float(dt)),
+                steps=np.full(n, int(steps)),
+                seed=np.full(n, seed_value),
+                backend=np.full(n, backend),
+                tol_pos=np.full(n, float(tolerance[0])),
+                tol_rot=np.full(n, float(tolerance[1])),
+                damping=np.full(n, float(damping)),
+                solve_frame=np.full(n, solve.frame),
+                damping_scheme=np.full(n, solve.damping),
+                epsilon=np.full(n, float(solve.epsilon)),
+                lambda2_max=np.full(n, float(solve.lambda2_max)),
+            )
+            cols.update(desc)
+            cols.update(metrics_of[j, i])
+            frames.append(pd.DataFrame(cols))
     table = _per_bulge(pd.concat(frames, ignore_index=True))
-    table = _nan_free(failure_causes(model, table))
+    table = _nan_free(failure_causes(model, table, int(chunk_size) if pad else None))
     return Results(table=table, summary=summarize(table, by=by) if summary else None)
 
 
