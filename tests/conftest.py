@@ -5,16 +5,29 @@ default dtype.
 """
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
-# No persistent compilation cache (the CLI turns it on): tests compile as a fresh machine does and
-# write nothing to the home folder; test_parallel checks the cache in a subprocess.
-os.environ["DQJAX_CACHE_DIR"] = "off"
+# A persistent compilation cache for this run only: a folder made by the first process (pytest's
+# controller; xdist workers and the tests' subprocesses inherit it), removed at the end. Many test
+# files compile the same programs (and each file's programs are dropped after it, below); reading
+# them back instead of recompiling is most of the suite's time. Nothing is written to the home
+# folder and every run starts empty, as a fresh machine does. test_parallel checks the cache.
+if "DQJAX_TEST_XLA_CACHE" not in os.environ:
+    os.environ["DQJAX_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="dqjax-test-xla-")
+    _OWNS_CACHE = True
+else:
+    _OWNS_CACHE = False
+os.environ["DQJAX_CACHE_DIR"] = os.environ["DQJAX_TEST_XLA_CACHE"]
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+from dqjax.parallel import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
 # Start JAX's backends now, with one CPU device: a test that calls the CLI (which asks for one
 # device per core before JAX starts) must not change the device count of the tests after it.
 jax.devices()
@@ -35,3 +48,8 @@ def _free_compiled_programs():
     program of every file it ran (≈ 7 GB resident by the end of the suite)."""
     yield
     jax.clear_caches()
+
+
+def pytest_unconfigure(config):
+    if _OWNS_CACHE and not hasattr(config, "workerinput"):  # the controller, not an xdist worker
+        shutil.rmtree(os.environ["DQJAX_TEST_XLA_CACHE"], ignore_errors=True)
