@@ -293,10 +293,10 @@ def _barrier(name: str, count: int) -> None:
         from jax._src import distributed  # noqa: PLC0415
 
         client = distributed.global_state.client
-        wait = client.wait_at_barrier
+        wait = client.wait_at_barrier if client is not None else None
     except (ImportError, AttributeError):
-        client = None
-    if client is None:
+        wait = None
+    if wait is None:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
         multihost_utils.sync_global_devices(name)
@@ -504,14 +504,14 @@ def _run_locked(
         # Every process has written its share (or stopped): process 0 merges what is on disk.
         _barrier("dqjax-sweep-computed", count)
         if index != 0:
-            files = [chunk_path(out, i) for i in sorted(tables)]
+            parts = [chunk_path(out, i) for i in sorted(tables)]
             done = all(chunk_path(out, i).is_file() for i in range(n_chunks))
             mine_table = (
                 pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
                 if tables
                 else pd.DataFrame()
             )
-            return SweepResult(mine_table, pd.DataFrame(), out, tuple(files), done)
+            return SweepResult(mine_table, pd.DataFrame(), out, tuple(parts), done)
         for i, (a, b) in enumerate(spans):
             if i not in tables:
                 t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
@@ -708,6 +708,7 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
 
     trials = ctx.trials.select(np.arange(start, stop))
     res = evaluate(ctx.chain, trials, trial_offset=start, **_evaluate_kwargs(cfg, ctx.settings))
+    assert res is not None  # None only with compile_only
     return res.table
 
 
@@ -739,7 +740,8 @@ class _CompileAhead:
         import jax  # noqa: PLC0415
 
         self.error: BaseException | None = None
-        x64, device = bool(jax.config.jax_enable_x64), jax.config.jax_default_device
+        x64 = bool(getattr(jax.config, "jax_enable_x64", False))
+        device = getattr(jax.config, "jax_default_device", None)
 
         def run():
             import contextlib  # noqa: PLC0415
@@ -773,8 +775,8 @@ def _compile_chunk(cfg: SweepConfig) -> None:
     q0 = np.zeros((n, joints), cfg.dtype)
     goal = np.zeros((n, 8), cfg.dtype)
     goal[:, 0] = 1.0
-    trials = Trials(
+    fields: dict[str, Any] = dict(  # shapes only: the same programs as the sweep's numpy rows
         q0=q0, goal=goal, valid=np.ones(n, bool), reason=np.zeros(n, np.int32), q_goal=q0,
-        info={}, key=None, kind=cfg.goal,
     )  # fmt: skip
+    trials = Trials(**fields, info={}, key=None, kind=cfg.goal)
     evaluate(chain, trials, compile_only=True, **_evaluate_kwargs(cfg, controller_settings(cfg)))

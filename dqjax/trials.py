@@ -562,8 +562,8 @@ def screw_goals(
                 f"remaining rows are flagged valid=False",
                 stacklevel=2,
             )
-    cols = [jnp.asarray(c) for c in cols]
-    q0, goal, valid, reason, q_goal, pos, rot, from_start, angle, d = cols
+    arrays = [jnp.asarray(c) for c in cols]
+    q0, goal, valid, reason, q_goal, pos, rot, from_start, angle, d = arrays
     return Trials(
         q0=q0,
         goal=goal,

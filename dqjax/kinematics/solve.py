@@ -259,7 +259,7 @@ def _sigma2_of_gram_jvp(iterations, primals, tangents):
     u = _forward(L, inv_d, ys[k])
     rayleigh = 1.0 / sum(ui * ui for ui in u)
     # dr = Σ_(i,l) coef_(i,l) ŷ_iᵀ dA ŷ_l over the pairs of dm_2k and dm_(2k+1)
-    coef: dict[tuple[int, int], Array] = {}
+    coef = {}
     for j, sign in ((2 * k, -1.0), (2 * k + 1, 1.0)):
         for i in range(1, j + 1):
             pair = (min(i, j + 1 - i), max(i, j + 1 - i))

@@ -120,7 +120,7 @@ def _scan(body, carry, length: int, static: _Static):
     return carry
 
 
-def _core(chain, gains, q0, goal, scalars, plant_params, law, static: _Static):
+def _core(chain, gains, q0, goal, scalars, plant_params, law, *, static: _Static):
     """The traced rollout over a flat batch ``q0 (B, n)``, ``goal (B, 8)`` or ``(B, K, 8)``
     (``law``: the ``(B,)`` law index of each row, ``None`` for a single law).
 
