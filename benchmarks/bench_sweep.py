@@ -279,6 +279,11 @@ def main(argv=None) -> None:
     p.add_argument("--out", help="JSON path (default benchmarks/results/sweep_<job>_<device>.json)")
     p.add_argument("--notes", default="", help="free text stored in the JSON (machine load etc.)")
     p.add_argument(
+        "--cache",
+        help="the compilation cache folder of the prime and warm runs (default: a fresh one; "
+        "give one to compare warm runs of several invocations on the same cache)",
+    )
+    p.add_argument(
         "--processes",
         type=int,
         default=1,
@@ -305,11 +310,11 @@ def main(argv=None) -> None:
     job_args += list(args.extra)
     sizes = _sizes(job_args)
     runs = [r.strip() for r in args.runs.split(",") if r.strip()]
-    if "warm" in runs and "prime" not in runs[: runs.index("warm")]:
+    if "warm" in runs and "prime" not in runs[: runs.index("warm")] and not args.cache:
         runs.insert(runs.index("warm"), "prime")  # a warm run needs a filled cache
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
-        cache = Path(tmp) / "cache"
+        cache = Path(args.cache) if args.cache else Path(tmp) / "cache"
         for label in runs:
             env = {"DQJAX_CACHE_DIR": "off"} if label == "cold" else {"DQJAX_CACHE_DIR": str(cache)}
             if label not in ("cold", "prime", "warm"):
