@@ -457,14 +457,14 @@ def in_blocks(fn, block: int, *arrays):
     For functions whose rows are independent (a trial's numbers never depend on the others):
     every call then has one shape, so a jitted ``fn`` compiles once however many rows a caller
     has (a sweep's last, shorter chunk; a sampler's varying number of retries)."""
-    arrays = [np.asarray(a) for a in arrays]
-    rows = arrays[0].shape[0]
+    data = [np.asarray(a) for a in arrays]
+    rows = data[0].shape[0]
     if rows == 0:
         raise InputError("in_blocks: no rows")
     parts = []
     for start in range(0, rows, block):
         idx = np.minimum(np.arange(start, start + block), rows - 1)
-        out = fn(*(a[idx] for a in arrays))
+        out = fn(*(a[idx] for a in data))
         keep = min(block, rows - start)
         parts.append(jax.tree.map(lambda x, keep=keep: np.asarray(x)[:keep], out))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)

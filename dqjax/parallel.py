@@ -97,7 +97,7 @@ def batch_devices(devices=None) -> list:
         if not found:
             raise InputError("devices: expected at least one device")
         return found
-    default = jax.config.jax_default_device
+    default = getattr(jax.config, "jax_default_device", None)
     platform = getattr(default, "platform", default) if default is not None else None
     local = jax.local_devices(backend=platform) if platform else jax.local_devices()
     if devices is None or devices == "all":

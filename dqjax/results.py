@@ -426,7 +426,7 @@ def _worker_init(model) -> None:
     _WORKER_MODEL[:] = [model]
 
 
-def _worker_chunk_metrics(*args) -> dict[str, np.ndarray]:
+def _worker_chunk_metrics(*args) -> dict[str, np.ndarray] | None:
     return _chunk_metrics(_WORKER_MODEL[0], *args)
 
 
@@ -491,13 +491,15 @@ def _run_chunks(
         return (laws, batch, q0[rows], goal[rows], run_kwargs)  # numpy, gathered on the host
 
     if compile_only:  # every batch has the first one's shapes
-        return _chunk_metrics(model, *task(starts[0]), compile_only=True)
+        laws_, rows_, q0_, goal_, kw_ = task(starts[0])
+        return _chunk_metrics(model, laws_, rows_, q0_, goal_, kw_, compile_only=True)
     done: dict[int, dict[str, np.ndarray]] = {}
     if pool is None:
         results = ((i, _chunk_metrics(model, *task(a))) for i, a in enumerate(starts))
     else:
         results = pool.imap_unordered(_worker_chunk_metrics, [task(a) for a in starts])
     for i, metrics in results:
+        assert metrics is not None  # computed (not compile-only)
         done[i] = {k: v[: min(starts[i] + size, total) - starts[i]] for k, v in metrics.items()}
         if bar is not None:
             bar.update(1)

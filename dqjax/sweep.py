@@ -289,14 +289,14 @@ def _barrier(name: str, count: int) -> None:
     (``multihost_utils.sync_global_devices``)."""
     if count <= 1:
         return
+    wait = None
     try:
         from jax._src import distributed  # noqa: PLC0415
 
-        client = distributed.global_state.client
-        wait = client.wait_at_barrier
-    except (ImportError, AttributeError):
-        client = None
-    if client is None:
+        wait = getattr(distributed.global_state.client, "wait_at_barrier", None)
+    except ImportError:
+        pass
+    if wait is None:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
         multihost_utils.sync_global_devices(name)
@@ -504,14 +504,14 @@ def _run_locked(
         # Every process has written its share (or stopped): process 0 merges what is on disk.
         _barrier("dqjax-sweep-computed", count)
         if index != 0:
-            files = [chunk_path(out, i) for i in sorted(tables)]
+            written = [chunk_path(out, i) for i in sorted(tables)]
             done = all(chunk_path(out, i).is_file() for i in range(n_chunks))
             mine_table = (
                 pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
                 if tables
                 else pd.DataFrame()
             )
-            return SweepResult(mine_table, pd.DataFrame(), out, tuple(files), done)
+            return SweepResult(mine_table, pd.DataFrame(), out, tuple(written), done)
         for i, (a, b) in enumerate(spans):
             if i not in tables:
                 t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
@@ -708,6 +708,7 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
 
     trials = ctx.trials.select(np.arange(start, stop))
     res = evaluate(ctx.chain, trials, trial_offset=start, **_evaluate_kwargs(cfg, ctx.settings))
+    assert res is not None  # computed (not compile-only)
     return res.table
 
 
@@ -739,7 +740,8 @@ class _CompileAhead:
         import jax  # noqa: PLC0415
 
         self.error: BaseException | None = None
-        x64, device = bool(jax.config.jax_enable_x64), jax.config.jax_default_device
+        x64 = bool(getattr(jax.config, "jax_enable_x64", False))
+        device = getattr(jax.config, "jax_default_device", None)
 
         def run():
             import contextlib  # noqa: PLC0415
@@ -765,6 +767,8 @@ class _CompileAhead:
 def _compile_chunk(cfg: SweepConfig) -> None:
     """:func:`dqjax.results.evaluate` of a chunk's shapes in ``compile_only`` mode (placeholder
     trials: the start ``q = 0`` and the identity goal; only their shapes and dtype matter)."""
+    import jax.numpy as jnp  # noqa: PLC0415
+
     from dqjax.results import evaluate  # noqa: PLC0415
     from dqjax.trials import Trials  # noqa: PLC0415
 
@@ -774,7 +778,7 @@ def _compile_chunk(cfg: SweepConfig) -> None:
     goal = np.zeros((n, 8), cfg.dtype)
     goal[:, 0] = 1.0
     trials = Trials(
-        q0=q0, goal=goal, valid=np.ones(n, bool), reason=np.zeros(n, np.int32), q_goal=q0,
-        info={}, key=None, kind=cfg.goal,
+        q0=jnp.asarray(q0), goal=jnp.asarray(goal), valid=jnp.ones(n, bool),
+        reason=jnp.zeros(n, jnp.int32), q_goal=jnp.asarray(q0), info={}, key=None, kind=cfg.goal,
     )  # fmt: skip
     evaluate(chain, trials, compile_only=True, **_evaluate_kwargs(cfg, controller_settings(cfg)))

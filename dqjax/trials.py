@@ -562,8 +562,7 @@ def screw_goals(
                 f"remaining rows are flagged valid=False",
                 stacklevel=2,
             )
-    cols = [jnp.asarray(c) for c in cols]
-    q0, goal, valid, reason, q_goal, pos, rot, from_start, angle, d = cols
+    q0, goal, valid, reason, q_goal, pos, rot, from_start, angle, d = (jnp.asarray(c) for c in cols)
     return Trials(
         q0=q0,
         goal=goal,

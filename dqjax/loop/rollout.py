@@ -192,7 +192,8 @@ def _differentiable(static: _Static) -> _Static:
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _run(static: _Static, chain_static, args):
     chain = chain_static if chain_static is not None else args[0]
-    return _core(chain, *args[1:], static=static)
+    gains, q0, goal, scalars, plant_params, law = args[1:]
+    return _core(chain, gains, q0, goal, scalars, plant_params, law, static=static)
 
 
 def _run_fwd(static, chain_static, args):
@@ -204,7 +205,8 @@ def _run_bwd(static, chain_static, args, cotangent):
 
     def f(a):
         chain = chain_static if chain_static is not None else a[0]
-        return _core(chain, *a[1:], static=slow)
+        gains, q0, goal, scalars, plant_params, law = a[1:]
+        return _core(chain, gains, q0, goal, scalars, plant_params, law, static=slow)
 
     _, vjp = jax.vjp(f, args)
     return vjp(cotangent)
@@ -675,8 +677,8 @@ def rollout(
     )
 
 
-def _objective_core(chain, *args, static: _Static):
-    metrics, _, terms = _core(chain, *args, static=static)
+def _objective_core(chain, gains, q0, goal, scalars, plant_params, law, static: _Static):
+    metrics, _, terms = _core(chain, gains, q0, goal, scalars, plant_params, law, static=static)
     return metrics, terms
 
 
