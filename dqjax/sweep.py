@@ -731,8 +731,9 @@ class _CompileAhead:
     causes) in a thread while the trials are drawn: XLA compiles without Python's lock, so on a
     machine of several cores the sampler's and the rollout's compilations overlap (seconds of a
     cold run; a warm run loads them from the cache either way). The thread traces with the
-    caller's dtype and device (JAX's context settings are per thread). :meth:`join` waits and
-    re-raises its error; the chunks then find every program compiled."""
+    caller's dtype and device (JAX's context settings are per thread). :meth:`join` waits; the
+    chunks then find every program compiled (should the thread fail, :meth:`join` warns and the
+    chunks compile as without it)."""
 
     def __init__(self, cfg: SweepConfig):
         import threading  # noqa: PLC0415
@@ -752,7 +753,7 @@ class _CompileAhead:
                         stack.enter_context(jax.default_device(device))
                     stack.enter_context(jax.enable_x64(x64))
                     _compile_chunk(cfg)
-            except BaseException as exc:  # noqa: BLE001  (re-raised by join)
+            except BaseException as exc:  # noqa: BLE001  (reported by join)
                 self.error = exc
 
         self.thread = threading.Thread(target=run, name="dqjax-compile-ahead", daemon=True)
@@ -760,8 +761,15 @@ class _CompileAhead:
 
     def join(self) -> None:
         self.thread.join()
-        if self.error is not None:
-            raise self.error
+        if self.error is not None:  # an optimisation only: the chunks then compile themselves
+            import warnings  # noqa: PLC0415
+
+            warnings.warn(
+                f"dqjax sweep: compiling ahead failed ({self.error!r}); the chunks compile their "
+                "programs themselves",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
 
 def _compile_chunk(cfg: SweepConfig) -> None:
