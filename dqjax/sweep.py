@@ -289,13 +289,13 @@ def _barrier(name: str, count: int) -> None:
     (``multihost_utils.sync_global_devices``)."""
     if count <= 1:
         return
+    wait = None
     try:
         from jax._src import distributed  # noqa: PLC0415
 
-        client = distributed.global_state.client
-        wait = client.wait_at_barrier if client is not None else None
-    except (ImportError, AttributeError):
-        wait = None
+        wait = getattr(distributed.global_state.client, "wait_at_barrier", None)
+    except ImportError:
+        pass
     if wait is None:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
@@ -504,14 +504,14 @@ def _run_locked(
         # Every process has written its share (or stopped): process 0 merges what is on disk.
         _barrier("dqjax-sweep-computed", count)
         if index != 0:
-            parts = [chunk_path(out, i) for i in sorted(tables)]
+            written = [chunk_path(out, i) for i in sorted(tables)]
             done = all(chunk_path(out, i).is_file() for i in range(n_chunks))
             mine_table = (
                 pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
                 if tables
                 else pd.DataFrame()
             )
-            return SweepResult(mine_table, pd.DataFrame(), out, tuple(parts), done)
+            return SweepResult(mine_table, pd.DataFrame(), out, tuple(written), done)
         for i, (a, b) in enumerate(spans):
             if i not in tables:
                 t = _read_chunk(chunk_path(out, i), (b - a) * n_settings)
@@ -708,7 +708,7 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
 
     trials = ctx.trials.select(np.arange(start, stop))
     res = evaluate(ctx.chain, trials, trial_offset=start, **_evaluate_kwargs(cfg, ctx.settings))
-    assert res is not None  # None only with compile_only
+    assert res is not None  # computed (not compile-only)
     return res.table
 
 
@@ -731,8 +731,9 @@ class _CompileAhead:
     causes) in a thread while the trials are drawn: XLA compiles without Python's lock, so on a
     machine of several cores the sampler's and the rollout's compilations overlap (seconds of a
     cold run; a warm run loads them from the cache either way). The thread traces with the
-    caller's dtype and device (JAX's context settings are per thread). :meth:`join` waits and
-    re-raises its error; the chunks then find every program compiled."""
+    caller's dtype and device (JAX's context settings are per thread). :meth:`join` waits; the
+    chunks then find every program compiled (should the thread fail, :meth:`join` warns and the
+    chunks compile as without it)."""
 
     def __init__(self, cfg: SweepConfig):
         import threading  # noqa: PLC0415
@@ -752,7 +753,7 @@ class _CompileAhead:
                         stack.enter_context(jax.default_device(device))
                     stack.enter_context(jax.enable_x64(x64))
                     _compile_chunk(cfg)
-            except BaseException as exc:  # noqa: BLE001  (re-raised by join)
+            except BaseException as exc:  # noqa: BLE001  (reported by join)
                 self.error = exc
 
         self.thread = threading.Thread(target=run, name="dqjax-compile-ahead", daemon=True)
@@ -760,13 +761,22 @@ class _CompileAhead:
 
     def join(self) -> None:
         self.thread.join()
-        if self.error is not None:
-            raise self.error
+        if self.error is not None:  # an optimisation only: the chunks then compile themselves
+            import warnings  # noqa: PLC0415
+
+            warnings.warn(
+                f"dqjax sweep: compiling ahead failed ({self.error!r}); the chunks compile their "
+                "programs themselves",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
 
 def _compile_chunk(cfg: SweepConfig) -> None:
     """:func:`dqjax.results.evaluate` of a chunk's shapes in ``compile_only`` mode (placeholder
     trials: the start ``q = 0`` and the identity goal; only their shapes and dtype matter)."""
+    import jax.numpy as jnp  # noqa: PLC0415
+
     from dqjax.results import evaluate  # noqa: PLC0415
     from dqjax.trials import Trials  # noqa: PLC0415
 
@@ -775,8 +785,8 @@ def _compile_chunk(cfg: SweepConfig) -> None:
     q0 = np.zeros((n, joints), cfg.dtype)
     goal = np.zeros((n, 8), cfg.dtype)
     goal[:, 0] = 1.0
-    fields: dict[str, Any] = dict(  # shapes only: the same programs as the sweep's numpy rows
-        q0=q0, goal=goal, valid=np.ones(n, bool), reason=np.zeros(n, np.int32), q_goal=q0,
+    trials = Trials(
+        q0=jnp.asarray(q0), goal=jnp.asarray(goal), valid=jnp.ones(n, bool),
+        reason=jnp.zeros(n, jnp.int32), q_goal=jnp.asarray(q0), info={}, key=None, kind=cfg.goal,
     )  # fmt: skip
-    trials = Trials(**fields, info={}, key=None, kind=cfg.goal)
     evaluate(chain, trials, compile_only=True, **_evaluate_kwargs(cfg, controller_settings(cfg)))
