@@ -306,7 +306,19 @@ def _check_info_json(info):
 
 def test_info_in_process(tmp_path, monkeypatch, capsys):
     """No cache folder yet (a path that does not exist): reported, not an error."""
+    import jax
+
     monkeypatch.setenv("DQJAX_CACHE_DIR", str(tmp_path / "missing"))
+    # the suite's own cache (conftest) is active in this process: `info` would report it
+    previous = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        _info_without_cache_folder(tmp_path, capsys)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", previous)
+
+
+def _info_without_cache_folder(tmp_path, capsys):
     code, out, err = run_cli(["info"], capsys)
     assert code == 0, err
     _check_info_text(out)
