@@ -208,10 +208,17 @@ def _sigma2_estimate(L, inv_d, iterations: int = ITERATIONS):
     x = _start_vector()
     for _ in range(iterations):
         x, _ = _iterate(L, inv_d, x)
+    rayleigh, _, pivot = _bounds_at(L, inv_d, x)
+    return jnp.minimum(rayleigh, pivot)
+
+
+def _bounds_at(L, inv_d, x):
+    """The two upper bounds of ``λ_min(A)`` at the unit vector ``x``: the Rayleigh quotient
+    ``1/‖L⁻¹x‖²``, and the pivots ``L_jj²`` with their minimum; ``(rayleigh, pivots, pivot)``."""
     u = _forward(L, inv_d, x)
     rayleigh = 1.0 / sum(ui * ui for ui in u)
-    pivot = functools.reduce(jnp.minimum, [1.0 / (d * d) for d in inv_d])
-    return jnp.minimum(rayleigh, pivot)
+    pivots = [1.0 / (d * d) for d in inv_d]
+    return rayleigh, pivots, functools.reduce(jnp.minimum, pivots)
 
 
 def _floor(A0, dtype):
@@ -256,8 +263,7 @@ def _sigma2_of_gram_jvp(iterations, primals, tangents):
         log_p.append(log_p[-1] + jnp.log(n))
     c = sum(a * b for a, b in zip(ys[k], ys[k + 1], strict=True))  # ŷ_kᵀ ŷ_(k+1) > 0
     log_m = {2 * k: 2 * log_p[k], 2 * k + 1: log_p[k] + log_p[k + 1] + jnp.log(c)}
-    u = _forward(L, inv_d, ys[k])
-    rayleigh = 1.0 / sum(ui * ui for ui in u)
+    rayleigh, pivots, pivot = _bounds_at(L, inv_d, ys[k])
     # dr = Σ_(i,l) coef_(i,l) ŷ_iᵀ dA ŷ_l over the pairs of dm_2k and dm_(2k+1)
     coef = {}
     for j, sign in ((2 * k, -1.0), (2 * k + 1, 1.0)):
@@ -265,8 +271,6 @@ def _sigma2_of_gram_jvp(iterations, primals, tangents):
             pair = (min(i, j + 1 - i), max(i, j + 1 - i))
             term = sign * rayleigh * jnp.exp(log_p[i] + log_p[j + 1 - i] - log_m[j])
             coef[pair] = coef[pair] + term if pair in coef else term
-    pivots = [1.0 / (d * d) for d in inv_d]
-    pivot = functools.reduce(jnp.minimum, pivots)
     first, taken = [None] * 6, jnp.zeros(like.shape, bool)  # one-hot of the smallest pivot
     for j in range(6):
         hit = (pivots[j] == pivot) & ~taken
