@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dqjax import config, sweep
+from dqjax import config, results, sweep
 from dqjax.config import ConfigError
 
 VALUES = {"trials": 6, "chunk_size": 2, "controllers": ["proportional"]}
@@ -28,6 +28,31 @@ VALUES = {"trials": 6, "chunk_size": 2, "controllers": ["proportional"]}
 
 def fake_context(cfg):
     return {"settings": [(name, {}) for name in cfg.controllers]}
+
+
+def fake_rows(seed, settings, start, stop, **columns):
+    """The rows of a fake chunk: deterministic per (seed, trial, setting), independent of the
+    chunking; ``columns`` are added to every row (after ``setting``)."""
+    rows = []
+    for s, (name, gains) in enumerate(settings):
+        for trial in range(start, stop):
+            rng = np.random.default_rng([seed, trial, s])
+            rows.append(
+                {
+                    "trial": trial,
+                    "controller": name,
+                    "setting_index": s,
+                    "setting": results.setting_label(gains),
+                    **columns,
+                    "converged": bool(rng.random() < 0.8),
+                    "diverged": False,
+                    "t_converge": float(rng.exponential(1.0)),
+                    "rms_dev_screw": float(rng.exponential(1e-3)),
+                    "rms_dev_line": float(rng.exponential(1e-2)),
+                    "joint_travel": float(rng.exponential(1.0)),
+                }
+            )
+    return pd.DataFrame(rows)
 
 
 def make_evaluator(tag: str, gate: str | None = None, log=print):
@@ -43,26 +68,7 @@ def make_evaluator(tag: str, gate: str | None = None, log=print):
                     raise TimeoutError(f"{gate}.go never appeared")
                 time.sleep(0.02)
         log(f"chunk {start} {stop}")
-        rows = []
-        for s, (name, _) in enumerate(ctx["settings"]):
-            for trial in range(start, stop):
-                rng = np.random.default_rng([cfg.seed, trial, s])
-                rows.append(
-                    {
-                        "trial": trial,
-                        "controller": name,
-                        "setting_index": s,
-                        "setting": "",
-                        "tag": tag,
-                        "converged": bool(rng.random() < 0.8),
-                        "diverged": False,
-                        "t_converge": float(rng.exponential(1.0)),
-                        "rms_dev_screw": float(rng.exponential(1e-3)),
-                        "rms_dev_line": float(rng.exponential(1e-2)),
-                        "joint_travel": float(rng.exponential(1.0)),
-                    }
-                )
-        return pd.DataFrame(rows)
+        return fake_rows(cfg.seed, ctx["settings"], start, stop, tag=tag)
 
     return evaluate
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+import sweep_fakes
 from scipy import stats
 
 from dqjax import config, results, sweep
@@ -30,25 +31,7 @@ def fake_context(cfg):
 
 def fake_evaluate(cfg, ctx, start, stop):
     CALLS.append((start, stop))
-    rows = []
-    for s, (name, gains) in enumerate(ctx["settings"]):
-        for trial in range(start, stop):
-            rng = np.random.default_rng([cfg.seed, trial, s])
-            rows.append(
-                {
-                    "trial": trial,
-                    "controller": name,
-                    "setting_index": s,
-                    "setting": results.setting_label(gains),
-                    "converged": bool(rng.random() < 0.8),
-                    "diverged": False,
-                    "t_converge": float(rng.exponential(1.0)),
-                    "rms_dev_screw": float(rng.exponential(1e-3)),
-                    "rms_dev_line": float(rng.exponential(1e-2)),
-                    "joint_travel": float(rng.exponential(1.0)),
-                }
-            )
-    return pd.DataFrame(rows)
+    return sweep_fakes.fake_rows(cfg.seed, ctx["settings"], start, stop)
 
 
 def small(tmp_path, **kw):
