@@ -410,7 +410,7 @@ def run_experiments(
     names: Sequence[str], out: str | Path, *, quick: bool = False, progress: bool = True
 ) -> dict[str, object]:
     """Run the experiment modules ``names`` into ``out/<name>``; returns their results by name."""
-    from tqdm.auto import tqdm
+    from dqjax._progress import progress_bar
 
     root = _experiments_dir()
     if not (root / "__init__.py").is_file():
@@ -421,7 +421,9 @@ def run_experiments(
     if str(root.parent) not in sys.path:
         sys.path.insert(0, str(root.parent))
     results = {}
-    bar = tqdm(names, desc="figures", unit="experiment", disable=not progress, file=sys.stderr)
+    bar = progress_bar(
+        names, desc="figures", unit="experiment", disable=not progress, file=sys.stderr
+    )
     for name in bar:
         bar.set_postfix_str(name)
         module = importlib.import_module(f"experiments.{name}")

@@ -474,9 +474,9 @@ def _run_chunks(
     starts = list(range(0, total, size))
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from dqjax._progress import progress_bar
 
-        bar = tqdm(total=len(starts), desc="rollouts", leave=False)
+        bar = progress_bar(total=len(starts), desc="rollouts", leave=False)
 
     def task(a):
         b = min(a + size, total)

@@ -415,7 +415,7 @@ def _run_locked(
     """:func:`run_sweep`'s work, with the folder's lock held: this process's share of the chunks
     (``share = (index, count)``: chunk ``i`` is computed by process ``i mod count``); process 0
     then merges every chunk."""
-    from tqdm.auto import tqdm  # noqa: PLC0415
+    from dqjax._progress import progress_bar  # noqa: PLC0415
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     custom = evaluate_chunk is not None or context_builder is not None
@@ -456,7 +456,7 @@ def _run_locked(
     context = build(cfg) if todo else None
     if ahead is not None:
         ahead.join()
-    bar = tqdm(
+    bar = progress_bar(
         total=len(mine),
         initial=initial,
         desc="sweep",

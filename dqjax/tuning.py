@@ -474,9 +474,9 @@ def tune(
     rows = []
     iterator: Any = range(iterations)
     if progress:
-        from tqdm.auto import tqdm
+        from dqjax._progress import progress_bar
 
-        iterator = tqdm(iterator, desc=f"tune {controller.name}", unit="it")
+        iterator = progress_bar(iterator, desc=f"tune {controller.name}", unit="it")
     n_rollouts = 0
     for it in iterator:
         q0, goal = _sample(sampler, chain, jax.random.fold_in(key_train, it), batch_size)
