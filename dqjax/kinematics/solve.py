@@ -162,13 +162,43 @@ def solve_components(cols, xi, z):
         z: damping, an array broadcasting against the batch (or a float).
 
     Returns:
-        ``(q̇, (L, inv_d, w))``: ``q̇`` an ``n``-tuple of arrays; the Cholesky factor (dict of
-        the strict lower entries), the reciprocal diagonal and ``w = A⁻¹ ξ`` for the JVP.
+        ``(q̇, w)``: ``q̇`` an ``n``-tuple of arrays and ``w = (J Jᵀ + z I)⁻¹ ξ`` (6 arrays).
     """
-    A = materialize(_shift(_gram(cols), z))
+    w = _spd_solve_components(_shift(_gram(cols), z), xi)
+    return _apply_transpose(cols, w), w
+
+
+def _spd_solve_components(A, b):
+    """``A⁻¹ b`` for the symmetric positive definite 6×6 ``A`` (dict of the 21 lower entries) and
+    six right-hand sides, structural values allowed (made arrays of the common batch shape)."""
+    arrays = [v for v in (*A.values(), *b) if v is not None and not isinstance(v, float)]
+    like = jnp.zeros(
+        jnp.broadcast_shapes(*(jnp.shape(v) for v in arrays)), jnp.result_type(*arrays)
+    )
+    A = materialize({k: sarray(v, like) for k, v in A.items()})
+    return _spd_solve(A, [sarray(v, like) for v in b])
+
+
+@jax.custom_jvp
+def _spd_solve(A, b):
+    """``w = A⁻¹ b`` by the unrolled Cholesky factorisation (``A``: dict of 21 arrays, ``b``: list
+    of 6). Its tangent ``dw = A⁻¹ (db − dA w)`` reuses the factor (:func:`_spd_solve_jvp`), so
+    neither forward nor reverse mode differentiates through the factorisation."""
     L, inv_d = _cholesky(A)
-    w = _cho_solve(L, inv_d, list(xi))
-    return _apply_transpose(cols, w), (L, inv_d, w)
+    return _cho_solve(L, inv_d, list(b))
+
+
+@_spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    # A w = b  ⇒  dA w + A dw = db: two substitutions with the primal factor, linear in (dA, db)
+    # (and so transposable for reverse mode).
+    A, b = primals
+    dA, db = tangents
+    L, inv_d = _cholesky(A)
+    w = _cho_solve(L, inv_d, list(b))
+    dA_w = [sum(dA[max(j, k), min(j, k)] * w[k] for k in range(6)) for j in range(6)]
+    dw = _cho_solve(L, inv_d, [db[j] - dA_w[j] for j in range(6)], boundaries=False)
+    return list(w), list(dw)
 
 
 def _forward(L, inv_d, b):
@@ -324,8 +354,7 @@ def robust_solve_components(cols, xi, scheme: str, z, epsilon=None, lambda2_max=
     z0 = _floor(A0, like.dtype)
     sigma2 = jnp.maximum(_sigma2_of_gram(A0, ITERATIONS), 0.0)
     lam2 = variable_damping(sigma2, epsilon, lambda2_max)
-    L, inv_d = _cholesky(_shift(A0, materialize(z0 + lam2)))
-    w = _cho_solve(L, inv_d, list(xi))
+    w = _spd_solve_components(_shift(A0, materialize(z0 + lam2)), xi)
     return _apply_transpose(cols, w, like), (sigma2, lam2)
 
 
@@ -364,39 +393,11 @@ def _cho_solve(L, inv_d, b, boundaries: bool = True):
     return mat(w)
 
 
-def _primal(J, xi, z):
-    cols = [tuple(J[..., j, i] for j in range(6)) for i in range(J.shape[-1])]
-    q_dot, (L, inv_d, w) = solve_components(cols, [xi[..., j] for j in range(6)], z)
-    rows = [J[..., j, :] for j in range(6)]
-    return jnp.stack(q_dot, axis=-1), (rows, L, inv_d, w)
-
-
-@jax.custom_jvp
 def _solve(J, xi, z):
-    return _primal(J, xi, z)[0]
-
-
-@_solve.defjvp
-def _solve_jvp(primals, tangents):
-    # q̇ = Jᵀ w, A w = ξ, A = J Jᵀ + z I:
-    #   dw = A⁻¹ (dξ − dA w),  dA w = dJ q̇ + J (dJᵀ w) + dz w,  dq̇ = dJᵀ w + Jᵀ dw.
-    # The factor L is reused, so the tangent (and, transposed, the gradient) costs two
-    # substitutions instead of differentiating through the Cholesky factorisation.
-    J, xi, z = primals
-    dJ, dxi, dz = tangents
-    q_dot, (rows, L, inv_d, w) = _primal(J, xi, z)
-    drows = [dJ[..., j, :] for j in range(6)]
-    dJt_w = sum(drows[j] * w[j][..., None] for j in range(6))  # (..., n)
-    rhs = [
-        dxi[..., j]
-        - jnp.sum(drows[j] * q_dot, axis=-1)
-        - jnp.sum(rows[j] * dJt_w, axis=-1)
-        - dz * w[j]
-        for j in range(6)
-    ]
-    dw = _cho_solve(L, inv_d, rhs, boundaries=False)
-    dq_dot = dJt_w + sum(rows[j] * dw[j][..., None] for j in range(6))
-    return q_dot, dq_dot
+    # Differentiable through solve_components: the Gram products by autodiff, the solve by the
+    # custom JVP of _spd_solve (the factor reused).
+    q_dot, _ = solve_components(_cols(J), [xi[..., j] for j in range(6)], z)
+    return jnp.stack(q_dot, axis=-1)
 
 
 _solve_jit = jax.jit(_solve)
