@@ -14,8 +14,10 @@ Modules:
     dqjax.metrics      reference paths and deviations
     dqjax.results      result tables, summaries, Parquet (``evaluate``)
     dqjax.tuning       gradient-based gain tuning through the closed loop
+    dqjax.rendering    pictures and videos of trials (MuJoCo's offscreen renderer)
 
-Top level: ``panda()``, ``rollout(...)`` (``dqjax.loop.rollout``), ``evaluate(...)`` and the
+Top level: ``panda()``, ``rollout(...)`` (``dqjax.loop.rollout``), ``evaluate(...)``,
+``render(...)`` (``dqjax.rendering.render``) and the
 most used names below.
 """
 
@@ -90,6 +92,8 @@ __all__ = [
     "panda",
     "plants",
     "quat",
+    "render",
+    "rendering",
     "results",
     "rollout",
     "sample_configurations",
@@ -99,7 +103,7 @@ __all__ = [
 ]
 __version__ = "0.1.0"
 
-_LAZY = {"results", "tuning", "sweep", "plotting", "config"}
+_LAZY = {"results", "tuning", "sweep", "plotting", "config", "rendering"}
 
 
 def __getattr__(name):
@@ -110,4 +114,6 @@ def __getattr__(name):
         return importlib.import_module(f"dqjax.{name}")
     if name == "evaluate":
         return importlib.import_module("dqjax.results").evaluate
+    if name == "render":
+        return importlib.import_module("dqjax.rendering").render
     raise AttributeError(f"module 'dqjax' has no attribute {name!r}")

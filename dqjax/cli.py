@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"dqjax {__version__}")
     sub = parser.add_subparsers(
-        dest="command", metavar="{sweep,figures,tune,info}", parser_class=_Parser
+        dest="command", metavar="{sweep,figures,tune,info,render}", parser_class=_Parser
     )
 
     d = _config.SweepConfig()
@@ -243,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     from dqjax import info_cli  # `dqjax info`: versions, devices, cache, cores
 
     info_cli.add_parser(sub)
+    from dqjax import render_cli  # `dqjax render`: a video of one trial of a sweep
+
+    render_cli.add_parser(sub)
     return parser
 
 
@@ -500,6 +503,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from dqjax import info_cli
 
             return info_cli.run(args)
+        if args.command == "render":
+            from dqjax import render_cli
+
+            return render_cli.run(args)
         return _cmd_figures(args)
     except _OneLineError as exc:
         if os.environ.get("DQJAX_DEBUG"):

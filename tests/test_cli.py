@@ -376,3 +376,33 @@ def test_py_typed_is_in_the_package():
     assert (Path(dqjax.__file__).parent / "py.typed").is_file()
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert "py.typed" in pyproject["tool"]["setuptools"]["package-data"]["dqjax"]
+
+
+def test_render_reruns_the_worst_trial_and_writes_a_gif(full_run, capsys):
+    """`dqjax render` picks the worst row (largest deviation from the law's own reference), runs
+    that trial again from config.json (the same numbers as the table) and writes a GIF."""
+    from dqjax import render_cli
+
+    table = pd.read_parquet(full_run / "results.parquet")
+    row = render_cli.pick_row(table, "worst", controller="decoupled")
+    sub = table[table["controller"] == "decoupled"]
+    assert row["max_dev_line"] == sub["max_dev_line"].max()
+    assert render_cli.pick_row(table, "trial=3", controller="decoupled")["trial"] == 3
+    _, again, _ = render_cli.rerun_trial(full_run, row)
+    for name in ("max_dev_line", "final_pos_err"):
+        # float32 rounding: the sweep ran this trial in a batch of 10 rows, of two laws
+        assert float(again.metrics[name][0]) == pytest.approx(row[name], rel=1e-3, abs=2e-6)
+    out = full_run / "worst.gif"
+    code, stdout, err = run_cli(
+        ["render", "--sweep", str(full_run), "--which", "worst", "--controller", "decoupled",
+         "--out", str(out), "--size", "64x48"], capsys)  # fmt: skip
+    if code == 3:  # this machine cannot render; the message says what to install
+        assert "install" in err
+        pytest.skip(err.strip())
+    assert code == 0 and out.is_file() and stdout.strip() == str(out)
+    assert f"trial {row['trial']}, decoupled" in err
+    for bad, match in ((["--which", "middle"], "worst, best or trial=N"),
+                       (["--which", "trial=99"], "not in the table"),
+                       (["--size", "big"], "WIDTHxHEIGHT")):  # fmt: skip
+        code, _, err = run_cli(["render", "--sweep", str(full_run), *bad], capsys)
+        assert code == 2 and match in err
