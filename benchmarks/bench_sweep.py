@@ -42,12 +42,19 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
-# The jobs: `dqjax sweep` arguments (the demo's are those of `python -m dqjax.demo`).
+
+def _demo_args() -> list[str]:
+    """``make demo``'s sweep arguments, read from ``dqjax.demo`` (its one source). Called in the
+    parent only: importing dqjax starts JAX, which a child must not do before its set-up."""
+    sys.path.insert(0, str(ROOT))
+    from dqjax import demo  # noqa: PLC0415
+
+    return demo.sweep_args()
+
+
+# The jobs: `dqjax sweep` arguments, or a function returning them (the demo's: `dqjax.demo`).
 JOBS = {
-    "demo": [
-        "--trials", "2000", "--controllers", "all", "--gain", "k_all=2", "--bounds", "0.5,0.1",
-        "--duration", "4", "--chunk-size", "1000",
-    ],
+    "demo": _demo_args,
     "small": [
         "--trials", "64", "--duration", "1", "--controllers", "proportional,sjoberg,decoupled",
         "--gain", "k_all=1,3",
@@ -63,6 +70,12 @@ JOBS = {
         "--tau", "0.02", "--duration", "8", "--chunk-size", "100000",
     ],
 }  # fmt: skip
+
+
+def job_arguments(name: str) -> list[str]:
+    """The ``dqjax sweep`` arguments of the job ``name`` (without ``--device``)."""
+    job = JOBS[name]
+    return list(job() if callable(job) else job)
 
 
 # ------------------------------------------------------------------------------- child process
@@ -304,7 +317,7 @@ def main(argv=None) -> None:
     if args.child:
         _child(json.loads(args.child))
         return
-    job_args = list(JOBS[args.job]) + ["--device", args.device]
+    job_args = job_arguments(args.job) + ["--device", args.device]
     if args.trials:
         job_args += ["--trials", str(args.trials)]
     job_args += list(args.extra)
