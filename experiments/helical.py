@@ -72,6 +72,7 @@ def main(argv=None) -> dict:
                 **_common.scalar_metrics(rec.metrics),
                 "max_dev_screw_z1e-6": float(low.metrics["max_dev_screw"]),
                 "rms_dev_screw_z1e-6": float(low.metrics["rms_dev_screw"]),
+                "rms_dev_screw_motion_z1e-6": float(low.metrics["rms_dev_screw_motion"]),
             }
         )
     table = pd.DataFrame(rows)
@@ -111,7 +112,8 @@ def main(argv=None) -> dict:
         "goal_screw": {"theta_rad": float(sp.theta), "d_m": float(sp.d)},
         "runs": {
             r["run"]: {
-                "rms_dev_screw_m": r["rms_dev_screw"],
+                "rms_dev_screw_motion_m": r["rms_dev_screw_motion"],  # horizon-free
+                "rms_dev_screw_m": r["rms_dev_screw"],  # over the whole run (a labelled extra)
                 "max_dev_screw_m": r["max_dev_screw"],
                 "max_dev_screw_m_damping_1e-6": r["max_dev_screw_z1e-6"],
                 "t_converge_s": r["t_converge"],

@@ -2,14 +2,20 @@
 
 One random screw goal (seeded) is reached by the unbounded coupled law (proportional, eq. 31) and
 the decoupled law at gain 0.1 (UB), and by the bounded coupled law (33/34) at gain 5 with bounds
-0.1 rad/s and 0.1 m/s (B), as in the paper, and by its ratio-preserving variant (B ratio). Then
-a gain study: the deviation of the proportional law from its screw path and of the decoupled
-law from its straight line, against the gain, over a batch of random screw goals, on the ideal
-plant and on a first-order joint-velocity lag (τ = 20 ms); see :func:`gain_study`.
+0.1 rad/s and 0.1 m/s (B), as in the paper, and by its ratio-preserving variant (B ratio). Fig. 7
+compares the four runs with horizon-free measures (the largest deviation from each law's own
+reference and the RMS over the motion only, math.md §7) on three plants: the ideal plant, a
+first-order joint-velocity lag (τ = 20 ms) and the ``"panda"`` plant (libfranka's rate limits and
+the joint limits); see :func:`plant_comparison`. Then a gain study: the deviation of the
+proportional, the decoupled and both bounded laws from their own references against the gain,
+over a batch of random screw goals, on the same three plants; see :func:`gain_study`. The plant
+comparison and the gain study use the library's default solve (flange frame, variable damping),
+the recorded runs of Figs. 5–6 the paper's (constant z = 1e-3).
 
 Written to ``--out``: ``errors.png`` (Fig. 5), ``paths.png`` (Fig. 6), ``deviation.png``
-(Fig. 7), ``deviation_vs_gain.png``, ``metrics.csv`` (the three runs), ``gain_study.csv`` (one
-row per plant × controller × gain: median and quartiles over the trials), ``summary.json``.
+(Fig. 7, three plants), ``deviation_vs_gain.png``, ``metrics.csv`` (the four recorded runs, ideal
+plant), ``plants.csv`` (the four runs on each plant), ``gain_study.csv`` (one row per plant ×
+controller × gain: median and quartiles over the trials), ``summary.json``.
 """
 
 from __future__ import annotations
@@ -43,6 +49,21 @@ RUNS = {
 }
 COLORS = dict(zip(RUNS, ["tab:blue", "tab:red", "tab:green", "tab:olive"], strict=True))
 TAU = 0.02  # s, the lag plant's time constant
+# The plants compared: label -> (plant structure, lag τ). The ideal plant is the lag with τ = 0
+# (the same update, q ← q + dt q̇), so the ideal and the lag rows share one compiled program.
+PLANTS = {"ideal": ("lag", 0.0), "lag": ("lag", TAU), "panda": ("panda", 0.0)}
+PLANT_LABELS = {
+    "ideal": "ideal plant",
+    "lag": f"lag τ = {TAU * 1e3:.0f} ms",
+    "panda": "panda plant",
+}
+PLANT_COLORS = {"ideal": "tab:blue", "lag": "tab:orange", "panda": "tab:purple"}
+# The solve of the plant comparison and the gain study: the library's default (flange frame,
+# variable damping: no damping away from singularities), so that the deviations are the law's
+# and the plant's; the paper's constant z = 1e-3 alone bends the paths by ~1-2 mm (math.md §6).
+# The recorded runs of Figs. 5-6 keep the paper's solve (_common.record).
+SOLVE = None
+BOUNDS = {"theta_mu": 0.1, "d_mu": 0.1}  # the bounded laws' bounds in the gain study (as Fig. 5)
 SCREW_RANGES = {"angle_range": (0.5, 1.5), "translation_range": (0.02, 0.1), "axis_offset": 0.1}
 
 
@@ -56,54 +77,149 @@ def random_trials(chain, n: int, seed: int, dtype):
     return jnp.asarray(batch.q0, dtype), jnp.asarray(batch.goal, dtype)
 
 
-def gain_study(chain, gains, n_trials, seed, quick):
-    """Path deviation against gain for the proportional and decoupled laws, both plants.
+def _own(controller: str) -> str:
+    return "line" if controller == "decoupled" else "screw"
 
-    All gains run in one batch (gains of shape ``(G, 1)`` against trials ``(G, N)``, one compile
-    per law and plant) for ``8/min(gains)`` seconds (2 s with ``quick``), so every gain gets at
-    least eight time constants. The maximum deviation does not depend on how long a trial runs
-    after it has converged, so it is the number compared across gains; the RMS (averaged over the
-    whole run) is reported as well. ``quick`` runs the proportional law only, in float64 on one
-    trial (the shapes of the single-trial runs: one IK compile).
+
+def _mixed_rollouts(chain, controllers, gains, q0, goal, steps, plants, solve):
+    """Metrics of one batch of rows (``controllers[i]`` per row, ``gains`` per-row arrays) on
+    each plant of ``plants``: one program per plant structure (the τ of the lag is per row).
+
+    Returns ``{plant label: {metric: (R,) array}}``.
     """
     import jax.numpy as jnp
 
     from dqjax.loop import rollout
 
+    names = tuple(dict.fromkeys(controllers))
+    index = np.asarray([names.index(c) for c in controllers])
+    out = {}
+    for structure in dict.fromkeys(PLANTS[p][0] for p in plants):
+        labels = [p for p in plants if PLANTS[p][0] == structure]
+        taus = np.repeat([PLANTS[p][1] for p in labels], len(controllers))
+        reps = len(labels)
+        res = rollout(
+            chain,
+            names,
+            {k: jnp.asarray(np.tile(v, reps), q0.dtype) for k, v in gains.items()},
+            jnp.tile(q0, (reps, 1)),
+            jnp.tile(goal, (reps, 1)),
+            controller_index=np.tile(index, reps),
+            plant=structure,
+            plant_options={"tau": jnp.asarray(taus, q0.dtype)},
+            steps=steps,
+            solve=solve,
+        )
+        m = {k: np.asarray(v).reshape(reps, -1) for k, v in res.metrics.items()}
+        for i, label in enumerate(labels):
+            out[label] = {k: v[i] for k, v in m.items()}
+    return out
+
+
+def plant_comparison(chain, q0, goal, duration, plants=tuple(PLANTS)):
+    """The four runs of Figs. 5–7 on every plant of :data:`PLANTS`, horizon-free measures.
+
+    Columns: ``max_dev_own_m`` (the largest deviation from the law's own reference),
+    ``rms_dev_own_motion_m`` (the RMS until the tolerance is first reached), the labelled extra
+    ``rms_dev_own_horizon_m`` (over the whole ``duration``: it shrinks with every second a
+    converged trial sits still), ``t_converge_s``, ``converged``. ``plants``: labels of
+    :data:`PLANTS` (``--quick``: the ideal and the lag plant, one compiled program).
+    """
+    controllers = [ctrl for ctrl, _ in RUNS.values()]
+    names = ("k_r", "k_t", "theta_mu", "d_mu")
+    gains = {n: np.asarray([g.get(n, 1.0) for _, g in RUNS.values()]) for n in names}
+    steps = max(1, int(round(duration / _common.DT)))
+    metrics = _mixed_rollouts(
+        chain,
+        controllers,
+        gains,
+        np.tile(q0, (len(controllers), 1)),
+        np.tile(goal, (len(controllers), 1)),
+        steps,
+        plants,
+        SOLVE,
+    )
+    rows = []
+    for plant, m in metrics.items():
+        for i, (label, (ctrl, _)) in enumerate(RUNS.items()):
+            ref = _own(ctrl)
+            rows.append(
+                {
+                    "run": label,
+                    "controller": ctrl,
+                    "plant": plant,
+                    "tau_s": PLANTS[plant][1],
+                    "max_dev_own_m": float(m[f"max_dev_{ref}"][i]),
+                    "rms_dev_own_motion_m": float(m[f"rms_dev_{ref}_motion"][i]),
+                    "rms_dev_own_horizon_m": float(m[f"rms_dev_{ref}"][i]),
+                    "t_converge_s": float(m["t_converge"][i]),
+                    "converged": bool(m["converged"][i]),
+                    "joint_limit_hits": int(m["joint_limit_hits"][i]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def gain_study(chain, gains, n_trials, seed, quick):
+    """Path deviation against gain for the proportional, decoupled and both bounded laws
+    (bounds :data:`BOUNDS`), on every plant of :data:`PLANTS`.
+
+    All gains, laws and the ideal and lag plants run in one batch (one compile), the ``"panda"``
+    plant in a second, for ``8/min(gains)`` seconds (2 s with ``quick``), so every unbounded law
+    gets at least eight time constants. The maximum deviation and the RMS over the motion do not
+    depend on how long a trial runs after it has converged, so they are the numbers compared
+    across gains; the RMS over the whole run is kept as a labelled extra. ``quick`` runs the
+    proportional law in float64 on one trial.
+    """
+    import jax.numpy as jnp
+
     q0, goal = random_trials(chain, n_trials, seed + 1, jnp.float64 if quick else jnp.float32)
     duration = 2.0 if quick else 8.0 / min(gains)
-    laws = [("proportional", "screw"), ("decoupled", "line")][: 1 if quick else 2]
-    G = len(gains)
-    k_arr = jnp.asarray(gains, q0.dtype)[:, None]
+    laws = ("proportional",) if quick else (
+        "proportional", "decoupled", "bounded", "bounded_ratio"
+    )  # fmt: skip
+    G, N = len(gains), q0.shape[0]
+    # rows: law-major, then gain, then trial
+    controllers = [c for c in laws for _ in range(G * N)]
+    k = np.tile(np.repeat(np.asarray(gains, float), N), len(laws))
+    row_gains = {"k_r": k, "k_t": k}
+    if any(law.startswith("bounded") for law in laws):  # a gain no law reads is an error
+        row_gains |= {b: np.full(k.shape, v) for b, v in BOUNDS.items()}
+    reps = len(laws) * G
+    metrics = _mixed_rollouts(
+        chain,
+        controllers,
+        row_gains,
+        jnp.tile(q0, (reps, 1)),
+        jnp.tile(goal, (reps, 1)),
+        max(1, int(round(duration / _common.DT))),
+        tuple(PLANTS),
+        SOLVE,
+    )
     rows = []
-    for plant in ("ideal", "lag"):
-        opts = {"tau": TAU} if plant == "lag" else None
-        for ctrl, ref in laws:
-            res = rollout(
-                chain,
-                ctrl,
-                {"k_r": k_arr, "k_t": k_arr},
-                jnp.broadcast_to(q0, (G, *q0.shape)),
-                jnp.broadcast_to(goal, (G, *goal.shape)),
-                plant=plant,
-                plant_options=opts,
-                steps=max(1, int(round(duration / _common.DT))),
-            )
-            m = {k: np.asarray(v) for k, v in res.metrics.items()}
-            for g, k in enumerate(gains):
-                ok = ~m["diverged"][g]
+    for plant, m0 in metrics.items():
+        m = {key: v.reshape(len(laws), G, N) for key, v in m0.items()}
+        for li, ctrl in enumerate(laws):
+            ref = _own(ctrl)
+            for g, kk in enumerate(gains):
+                ok = ~m["diverged"][li, g]
                 row = {
                     "plant": plant,
-                    "tau_s": TAU if plant == "lag" else 0.0,
+                    "tau_s": PLANTS[plant][1],
                     "controller": ctrl,
                     "reference": ref,
-                    "gain": k,
+                    "gain": kk,
                     "duration_s": duration,
                     "n_trials": int(ok.sum()),
-                    "converged_share": float(np.mean(m["converged"][g])),
+                    "converged_share": float(np.mean(m["converged"][li, g])),
+                    "joint_limit_share": float(np.mean(m["joint_limit_hits"][li, g] > 0)),
                 }
-                for stat in ("max", "rms"):
-                    dev = m[f"{stat}_dev_{ref}"][g][ok]
+                for stat, key in (
+                    ("max", f"max_dev_{ref}"),
+                    ("rms_motion", f"rms_dev_{ref}_motion"),
+                    ("rms", f"rms_dev_{ref}"),  # over the whole run: a labelled extra
+                ):
+                    dev = m[key][li, g][ok]
                     q25, med, q75 = (
                         np.quantile(dev, [0.25, 0.5, 0.75]) if ok.any() else [np.nan] * 3
                     )
@@ -116,6 +232,77 @@ def gain_study(chain, gains, n_trials, seed, quick):
                     )
                 rows.append(row)
     return pd.DataFrame(rows)
+
+
+def plot_plants(plants: pd.DataFrame):
+    """Fig. 7 from :func:`plant_comparison`'s table: both measures, one bar per plant."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    width = 0.8 / len(PLANTS)
+    for ax, col, what in (
+        (axes[0], "max_dev_own_m", "largest deviation"),
+        (axes[1], "rms_dev_own_motion_m", "RMS deviation over the motion"),
+    ):
+        for j, plant in enumerate(dict.fromkeys(plants["plant"])):
+            vals = plants[plants["plant"] == plant].set_index("run").loc[list(RUNS), col]
+            ax.bar(
+                np.arange(len(RUNS)) + (j - (len(PLANTS) - 1) / 2) * width,
+                vals.to_numpy() * 1e3,
+                width,
+                color=PLANT_COLORS[plant],
+                label=PLANT_LABELS[plant],
+            )
+        ticks = [k.replace(" (", "\n(").replace(", ", ",\n") for k in RUNS]
+        ax.set_xticks(range(len(RUNS)), ticks, fontsize=7)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{what} [mm]", fontsize=9)
+        ax.set_title(f"{what} from the law's own reference", fontsize=9)
+        ax.grid(axis="y", alpha=0.3, which="both")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(
+        "Fig. 7, horizon-free: deviation from the screw path (coupled) / straight line "
+        "(decoupled), one goal, three plants",
+        fontsize=10,
+    )
+    return fig
+
+
+def plot_gain_study(study: pd.DataFrame):
+    """The deviation against the gain from :func:`gain_study`'s table, one panel per law."""
+    n_trials = int(study["n_trials"].max())
+    laws = list(dict.fromkeys(study["controller"]))
+    cols = min(2, len(laws))
+    rows = -(-len(laws) // cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False, constrained_layout=True
+    )
+    for ax, ctrl in zip(axes.flat, laws, strict=True):
+        ref = "straight line" if ctrl == "decoupled" else "screw path"
+        for plant in PLANTS:
+            s = study[(study["controller"] == ctrl) & (study["plant"] == plant)]
+            color = PLANT_COLORS[plant]
+            ax.plot(s["gain"], s["max_dev_median_m"] * 1e3, "o-", color=color,
+                    label=PLANT_LABELS[plant])  # fmt: skip
+            ax.fill_between(
+                s["gain"],
+                s["max_dev_q25_m"] * 1e3,
+                s["max_dev_q75_m"] * 1e3,
+                color=color,
+                alpha=0.2,
+            )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("gain k = k_r = k_t [1/s]")
+        ax.set_ylabel(f"max deviation from the {ref} [mm]", fontsize=9)
+        bound = " (bounds 0.1)" if ctrl.startswith("bounded") else ""
+        ax.set_title(f"{ctrl}{bound}", fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(
+        f"Path deviation against gain, median and quartiles over {n_trials} random goals\n"
+        "(on the ideal plant a gain only rescales time)",
+        fontsize=10,
+    )
+    return fig
 
 
 def main(argv=None) -> dict:
@@ -174,49 +361,20 @@ def main(argv=None) -> dict:
     )
     files.append(plotting.savefig(fig, args.out / "paths.png"))
 
-    # Fig. 7: RMS deviation from each law's own reference
-    own = [
-        r["rms_dev_line"] if r["controller"] == "decoupled" else r["rms_dev_screw"] for r in rows
-    ]
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
-    ax.bar(range(len(RUNS)), np.asarray(own) * 1e3, color=[COLORS[k] for k in RUNS])
-    ax.set_xticks(range(len(RUNS)), [k.replace(" (", "\n(") for k in RUNS], fontsize=8)
-    ax.set_ylabel("RMS deviation from own reference [mm]")
-    ax.set_title("Deviation from the screw path (coupled) / straight line (decoupled) (Fig. 7)")
-    ax.grid(axis="y", alpha=0.3)
+    # Fig. 7: horizon-free deviation from each law's own reference, on every plant
+    plants = plant_comparison(
+        chain, q0, goal, duration, ("ideal", "lag") if args.quick else tuple(PLANTS)
+    )
+    _common.write_csv(args.out, "plants.csv", plants)
+    fig = plot_plants(plants)
     files.append(plotting.savefig(fig, args.out / "deviation.png"))
 
-    # Gain study: ideal vs lag plant
+    # Gain study: ideal, lag and panda plant, four laws
     gains = [1.0, 4.0] if args.quick else [0.3, 1.0, 3.0, 10.0, 30.0]
     n_trials = 1 if args.quick else 32
     study = gain_study(chain, gains, n_trials, args.seed, args.quick)
     _common.write_csv(args.out, "gain_study.csv", study)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=False)
-    for ax, ctrl, ref in zip(
-        axes, ("proportional", "decoupled"), ("screw path", "straight line"), strict=True
-    ):
-        for plant, color in (("ideal", "tab:blue"), ("lag", "tab:orange")):
-            s = study[(study["controller"] == ctrl) & (study["plant"] == plant)]
-            if s.empty:  # --quick runs the proportional law only
-                continue
-            label = "ideal plant" if plant == "ideal" else f"lag plant τ = {TAU * 1e3:.0f} ms"
-            ax.plot(s["gain"], s["max_dev_median_m"] * 1e3, "o-", color=color, label=label)
-            ax.fill_between(
-                s["gain"],
-                s["max_dev_q25_m"] * 1e3,
-                s["max_dev_q75_m"] * 1e3,
-                color=color,
-                alpha=0.2,
-            )
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("gain k = k_r = k_t [1/s]")
-        ax.set_ylabel(f"max deviation from the {ref} [mm]")
-        ax.set_title(f"{ctrl}: median and quartiles over {n_trials} random goals", fontsize=9)
-        ax.grid(alpha=0.3, which="both")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
-    fig.suptitle("Path deviation against gain: a gain only rescales time without a lag")
+    fig = plot_gain_study(study)
     files.append(plotting.savefig(fig, args.out / "deviation_vs_gain.png"))
 
     summary = {
@@ -224,19 +382,32 @@ def main(argv=None) -> dict:
         "duration_s": duration,
         "runs": {
             r["run"]: {
-                "rms_dev_own_reference_m": o,
-                "rms_dev_screw_m": r["rms_dev_screw"],
-                "rms_dev_line_m": r["rms_dev_line"],
+                "max_dev_own_reference_m": r[
+                    "max_dev_line" if ctrl == "decoupled" else "max_dev_screw"
+                ],
+                "rms_dev_own_reference_motion_m": r[
+                    "rms_dev_line_motion" if ctrl == "decoupled" else "rms_dev_screw_motion"
+                ],
+                "rms_dev_own_reference_horizon_m": r[
+                    "rms_dev_line" if ctrl == "decoupled" else "rms_dev_screw"
+                ],
                 "t_converge_s": r["t_converge"],
                 "converged": r["converged"],
                 "final_err_norm": r["final_err_norm"],
             }
-            for r, o in zip(rows, own, strict=True)
+            for r, ctrl in zip(rows, (c for c, _ in RUNS.values()), strict=True)
         },
+        "plants": plants.to_dict(orient="records"),
         "gain_study": study.to_dict(orient="records"),
     }
     files.append(_common.write_json(args.out, "summary.json", summary))
-    return {"files": files, "summary": summary, "table": table, "gain_study": study}
+    return {
+        "files": files,
+        "summary": summary,
+        "table": table,
+        "plants": plants,
+        "gain_study": study,
+    }
 
 
 if __name__ == "__main__":

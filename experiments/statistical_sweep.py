@@ -1,7 +1,8 @@
 """A statistical sweep the paper could not run: many random screw goals × every controller × gains.
 
-Full size: 10,000 random screw goals (``dqjax.trials.screw_goals``: angle 0.1–1.5 rad, axial
-translation 0–0.1 m, axis within 0.1 m of the flange) × every registered controller × a tied gain
+Full size: 10,000 random screw goals (``dqjax.trials.screw_goals`` with the sweep's defaults:
+angle 0.1–1.5 rad, axial translation 0–0.1 m, the axis 0.2–0.6 m from the flange; the 2026-12-12
+runs of EXPERIMENTS.md had it within 0.1 m) × every registered controller × a tied gain
 grid k_all ∈ {1, 3, 10} (k_r = k_t = k), on the first-order-lag plant (τ = 20 ms) where the gain
 changes the path, for 8 s at the paper's 970 Hz. It runs through ``dqjax.sweep`` (chunked and
 resumable: ``--resume``). ``--quick``: 6 trials (random-configuration goals, which need no IK

@@ -145,6 +145,12 @@ def main(argv=None) -> dict:
             c: [float(sub.loc[c, f"joint_travel_{i + 1}"]) for i in range(n)] for c in CONTROLLERS
         }
         summary["tasks"][task] = {
+            # RMS over the motion only (horizon-free, math.md §7); the plain RMS is over the
+            # whole run and shrinks with every second a converged trial sits still
+            "proportional_rms_dev_screw_motion_m": float(
+                sub.loc["proportional", "rms_dev_screw_motion"]
+            ),
+            "decoupled_rms_dev_line_motion_m": float(sub.loc["decoupled", "rms_dev_line_motion"]),
             "proportional_rms_dev_screw_m": float(sub.loc["proportional", "rms_dev_screw"]),
             "proportional_max_dev_screw_m": float(sub.loc["proportional", "max_dev_screw"]),
             "decoupled_rms_dev_line_m": float(sub.loc["decoupled", "rms_dev_line"]),

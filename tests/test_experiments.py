@@ -65,10 +65,18 @@ def test_pose_to_pose(tmp_path):
     names = {p.name for p in out.glob("*.png")}
     assert names == {"errors.png", "paths.png", "deviation.png", "deviation_vs_gain.png"}
     study = pd.read_csv(out / "gain_study.csv")
-    assert set(study["plant"]) == {"ideal", "lag"}
+    assert set(study["plant"]) == {"ideal", "lag", "panda"}
     assert set(study["controller"]) == {"proportional"}  # --quick: the proportional law only
-    assert np.isfinite(study[["max_dev_median_m", "rms_dev_median_m"]]).all().all()
+    cols = ["max_dev_median_m", "rms_motion_dev_median_m", "rms_dev_median_m"]
+    assert np.isfinite(study[cols]).all().all()
     assert len(pd.read_csv(out / "metrics.csv")) == 4
+    plants = pd.read_csv(out / "plants.csv")
+    assert set(plants["plant"]) == {"ideal", "lag"}  # --quick: one program (the lag's τ per row)
+    ideal = plants[plants["plant"] == "ideal"].set_index("controller")
+    # the ideal plant rows are the ideal plant's: the proportional law stays on its screw (µm)
+    assert ideal.loc["proportional", "max_dev_own_m"] < 1e-4
+    # the per-part bound (33/34) leaves the screw path, the ratio-preserving one does not
+    assert ideal.loc["bounded", "max_dev_own_m"] > 10 * ideal.loc["bounded_ratio", "max_dev_own_m"]
 
 
 def test_curved_motion(tmp_path):
