@@ -169,7 +169,7 @@ def gain_study(chain, gains, n_trials, seed, quick):
     gets at least eight time constants. The maximum deviation and the RMS over the motion do not
     depend on how long a trial runs after it has converged, so they are the numbers compared
     across gains; the RMS over the whole run is kept as a labelled extra. ``quick`` runs the
-    proportional law in float64 on one trial.
+    proportional law in float64 on one trial, on the ideal and the lag plant (one program).
     """
     import jax.numpy as jnp
 
@@ -193,7 +193,7 @@ def gain_study(chain, gains, n_trials, seed, quick):
         jnp.tile(q0, (reps, 1)),
         jnp.tile(goal, (reps, 1)),
         max(1, int(round(duration / _common.DT))),
-        tuple(PLANTS),
+        ("ideal", "lag") if quick else tuple(PLANTS),  # quick: one program
         SOLVE,
     )
     rows = []

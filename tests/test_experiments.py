@@ -65,8 +65,9 @@ def test_pose_to_pose(tmp_path):
     names = {p.name for p in out.glob("*.png")}
     assert names == {"errors.png", "paths.png", "deviation.png", "deviation_vs_gain.png"}
     study = pd.read_csv(out / "gain_study.csv")
-    assert set(study["plant"]) == {"ideal", "lag", "panda"}
-    assert set(study["controller"]) == {"proportional"}  # --quick: the proportional law only
+    # --quick: the proportional law only, on the ideal and the lag plant (one program)
+    assert set(study["plant"]) == {"ideal", "lag"}
+    assert set(study["controller"]) == {"proportional"}
     cols = ["max_dev_median_m", "rms_motion_dev_median_m", "rms_dev_median_m"]
     assert np.isfinite(study[cols]).all().all()
     assert len(pd.read_csv(out / "metrics.csv")) == 4
