@@ -39,6 +39,7 @@ CONTROLLER_COLORS = {
     "proportional": "tab:blue",
     "bounded": "tab:green",
     "bounded_ratio": "tab:olive",
+    "bounded_ratio_origin": "tab:brown",
     "sjoberg": "tab:purple",
     "cosine": "tab:orange",
     "decoupled": "tab:red",

@@ -97,3 +97,13 @@ def test_bench_sweep_demo_job_is_the_demos_sweep(monkeypatch):
     assert (cfg.trials, cfg.duration) == (demo.TRIALS, demo.DURATION)
     assert cfg.gains["k_all"] == (demo.GAIN,)
     assert (cfg.gains["theta_mu"], cfg.gains["d_mu"]) == ((demo.BOUNDS[0],), (demo.BOUNDS[1],))
+
+
+def test_every_controller_has_its_own_colour():
+    # the demo's figures draw every registered law: two with one colour cannot be told apart
+    from matplotlib.colors import to_hex
+
+    from dqjax import plotting
+
+    colours = [to_hex(plotting.controller_color(n, i)) for i, n in enumerate(CONTROLLERS)]
+    assert len(set(colours)) == len(colours), dict(zip(CONTROLLERS, colours, strict=True))
