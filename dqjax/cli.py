@@ -94,7 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     a(
         "--controllers",
         metavar="LIST",
-        help=f"comma-separated controller names or 'all' (default: {','.join(d.controllers)})",
+        help="comma-separated controller names, 'all' (the paper's laws) or 'baselines' "
+        f"({', '.join(_config.CONTROLLER_GROUPS['baselines'])}) (default: "
+        f"{','.join(d.controllers)})",
     )
     a(
         "--gain",

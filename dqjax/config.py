@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from dqjax import defaults
-from dqjax.controllers import CONTROLLERS
+from dqjax.controllers import BASELINES, CONTROLLERS, PAPER_CONTROLLERS
 from dqjax.errors import InputError
 from dqjax.kinematics.solve import DAMPING_SCHEMES as _DAMPING_SCHEMES
 from dqjax.kinematics.solve import SOLVE_FRAMES as _SOLVE_FRAMES
@@ -47,7 +47,11 @@ __all__ = [
 # Every name and default below is read from the module that owns it (one source each): the
 # controllers and their default gains from ``dqjax.controllers.CONTROLLERS``, the plants from
 # ``dqjax.plants.PLANTS``, dt, damping and tolerances from ``dqjax.defaults``.
-DEFAULT_CONTROLLERS = tuple(CONTROLLERS)
+# The paper's laws; ``--controllers baselines`` names DQ Robotics' controllers and the ScLERP
+# tracker.
+DEFAULT_CONTROLLERS = PAPER_CONTROLLERS
+# Names that stand for several controllers in ``controllers``.
+CONTROLLER_GROUPS = {"all": PAPER_CONTROLLERS, "baselines": BASELINES}
 # Gain names understood by the controllers (math.md §5): k_r, k_t (proportional, bounded,
 # decoupled), k (Controller 1 and the cosine law), theta_mu [rad/s], d_mu [m/s] (bounds).
 # ``k_all`` is a shorthand grid entry: one value for k_r, k_t and k together (the paper's single
@@ -253,8 +257,7 @@ def from_mapping(values: Mapping[str, Any], base: SweepConfig | None = None) -> 
                 value = [v.strip() for v in value.split(",") if v.strip()]
             if not isinstance(value, Sequence) or not all(isinstance(v, str) for v in value):
                 raise ConfigError(f"controllers: expected a list of names, got {value!r}")
-            if "all" in value:
-                value = controller_names()
+            value = [n for v in value for n in CONTROLLER_GROUPS.get(v, (v,))]
             kw[key] = tuple(dict.fromkeys(value))
         elif key == "gains":
             merged = dict(base.gains)

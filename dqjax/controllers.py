@@ -49,7 +49,17 @@ from jax import Array
 from jaxtyping import ArrayLike, Float
 
 from dqjax import dq, quat
-from dqjax._numerics import check_last_dim, cross_c, dot_c, on_components, safe_sqrt, stack, unstack
+from dqjax._numerics import (
+    check_last_dim,
+    cross_c,
+    dot_c,
+    on_components,
+    safe_sqrt,
+    sarray,
+    smul,
+    stack,
+    unstack,
+)
 from dqjax.errors import InputError, InputTypeError
 
 __all__ = [
@@ -63,12 +73,20 @@ __all__ = [
     "sjoberg",
     "cosine",
     "decoupled",
+    "dqr_pose",
+    "dqr_pose_filtered",
+    "sclerp_track",
+    "pose_jacobian",
+    "min_jerk",
+    "LawContext",
     "Controller",
     "CONTROLLERS",
     "get_controller",
     "validate_gains",
     "gain_union",
     "gain_table",
+    "PAPER_CONTROLLERS",
+    "BASELINES",
 ]
 
 COMPONENTS = (
@@ -80,6 +98,10 @@ COMPONENTS = (
     "sjoberg_c",
     "cosine_c",
     "decoupled_c",
+    "dqr_pose_c",
+    "dqr_pose_filtered_c",
+    "sclerp_track_c",
+    "pose_jacobian_c",
 )
 """The component kernels of this module (package-internal API, not in ``__all__``; see
 ``docs/components.md``). The laws are also reachable as ``Controller.components``."""
@@ -375,45 +397,299 @@ def decoupled(
     return _on_arrays(decoupled_c)(gains, pose, goal)
 
 
+# Baselines: the controllers of DQ Robotics (Adorno and Marinho, IEEE RAM 2021) and a ScLERP
+# trajectory tracker. They read more than (pose, goal): the Jacobian, or the start of the motion
+# and the time (``LawContext``). The DQ Robotics laws return joint velocities, not a twist
+# (``Controller.jacobian == "pose"``): the closed loop uses them as the command and skips its
+# twist solve (dqjax.loop.step).
+
+
+class LawContext(NamedTuple):
+    """What a law may read besides the pose and the goal (component form; a field the law does
+    not declare in ``Controller.context`` may be ``None``).
+
+    Attributes:
+        cols: the columns of the spatial Jacobian ``J_s`` (``n`` 6-tuples ``(u_i, p_i × u_i)``).
+        t: ``(B,)`` time since the current goal's motion began (s): since ``t = 0``, or since the
+            switch to the current goal of a goal sequence.
+        start: the flange pose (8-tuple) at that time.
+    """
+
+    cols: list | None = None
+    t: Array | None = None
+    start: tuple | None = None
+
+
+def pose_jacobian_c(cols: list, pose: tuple) -> list:
+    """Columns (``n`` 8-tuples) of the pose Jacobian ``J_x = ∂vec8(x̂)/∂q`` from the spatial
+    Jacobian's columns: ``x̂̇ = ½ ξ ∘ x̂`` with ``ξ = Σ_i S_i q̇_i``, so column i is
+    ``vec8(½ Ŝ_i ∘ x̂)`` with ``Ŝ_i = u_i + ε (p_i × u_i)`` (math.md §1, §6). This is DQ Robotics'
+    ``pose_jacobian`` of a chain with the same forward kinematics."""
+    out = []
+    for c in cols:
+        col = dq.mul_c((None, *c[:3], None, *c[3:]), pose)
+        out.append(tuple(smul(0.5, x) for x in col))
+    return out
+
+
+def _matrix(cols: list, like: Array) -> Array:
+    """``(rows, B, n)`` → ``(B, rows, n)`` from ``n`` tuples of ``(B,)`` arrays or structural
+    values (``None`` = 0, a float = a constant)."""
+    return jnp.stack([jnp.stack([sarray(x, like) for x in c], -1) for c in cols], -1)
+
+
+_HI = jax.lax.Precision.HIGHEST  # no TF32 on GPUs (math.md §9)
+
+
+def _dqr_solve(J: Array, b: Array, lam: Array, lf2_fn) -> Array:
+    """``q̇ = V diag(w) Vᵀ Jᵀ b`` from the eigen-decomposition ``JᵀJ = V diag(μ) Vᵀ`` (μ = σ²,
+    the squared singular values of J), ``w_i = 1/(μ_i + λ² + λ_f,i²)`` on the directions DQ
+    Robotics keeps, 0 on the others (see :func:`dqr_pose_filtered`). ``J (B, 8, n)``, ``b (B, 8)``.
+
+    ``J_x = M(x̂) J_s`` with ``M`` 8×6, so ``rank J_x ≤ 6``: the ``n − 6`` smallest eigenvalues
+    are structural zeros (DQ Robotics' ``pinv`` and ``rank`` drop them: σ ≤ max(8, n)·eps·σ_1),
+    and so is any μ ≤ max(8, n)·eps·μ_max (numerically zero when read from ``JᵀJ``). On those
+    directions ``Jᵀb`` has no component, so dropping them is exact."""
+    n = J.shape[-1]
+    G = jnp.einsum("...ki,...kj->...ij", J, J, precision=_HI)
+    jtb = jnp.einsum("...ki,...k->...i", J, b, precision=_HI)
+    mu, V = jnp.linalg.eigh(G)
+    floor = max(8, n) * float(np.finfo(np.dtype(mu.dtype)).eps) * mu[..., -1:]
+    keep = (jnp.arange(n) >= max(n - 6, 0)) & (mu > floor)
+    den = mu + (lam * lam)[..., None] + lf2_fn(mu, keep)
+    w = jnp.where(keep, 1.0 / jnp.where(keep, den, 1.0), 0.0)
+    y = jnp.einsum("...ji,...j->...i", V, jtb, precision=_HI)
+    return jnp.einsum("...ij,...j->...i", V, w * y, precision=_HI)
+
+
+def _dqr_c(gains, pose, goal, ctx, law: str, filtered: bool):
+    dtype = pose[0].dtype
+    k = _gain(gains, "k", dtype, law)
+    lam = _gain(gains, "dqr_damping", dtype, law)
+    if ctx is None or ctx.cols is None:
+        raise InputError(f"{law!r} needs the Jacobian (context.cols)")
+    cols = ctx.cols
+    n = len(cols)
+    like = jnp.broadcast_arrays(*pose)[0]
+    J = _matrix(pose_jacobian_c(cols, pose), like)
+    # DQ Robotics' task error: vec8(x) − vec8(x_d), no double-cover handling (x̂ ≠ −x̂ here)
+    e = jnp.stack(jnp.broadcast_arrays(*(a - g for a, g in zip(pose, goal, strict=True))), -1)
+    b = -jnp.asarray(k)[..., None] * e
+    lam = jnp.broadcast_to(lam, like.shape)
+    if filtered and n >= 7:
+        eps = _gain(gains, "singular_region_size", dtype, law)
+        lmax = _gain(gains, "max_filtered_damping", dtype, law)
+        eps2 = jnp.broadcast_to(eps * eps, like.shape)[..., None]
+        lmax2 = jnp.broadcast_to(lmax * lmax, like.shape)[..., None]
+
+        def lf2(mu, keep):  # eq. (15) of Chiaverini 1997, per singular value below ε
+            active = keep & (mu < eps2)
+            return jnp.where(active, (1.0 - mu / jnp.where(active, eps2, 1.0)) * lmax2, 0.0)
+
+    else:  # n ≤ 6: J_x has full rank n, and DQ Robotics then never filters
+
+        def lf2(mu, keep):
+            return jnp.zeros_like(mu)
+
+    q_dot = _dqr_solve(J, b, lam, lf2)
+    return tuple(q_dot[..., i] for i in range(n))
+
+
+def dqr_pose_c(gains, pose, goal, ctx):
+    return _dqr_c(gains, pose, goal, ctx, "dqr_pose", filtered=False)
+
+
+def dqr_pose_filtered_c(gains, pose, goal, ctx):
+    return _dqr_c(gains, pose, goal, ctx, "dqr_pose_filtered", filtered=True)
+
+
+def min_jerk(t: Array, duration: Array) -> tuple[Array, Array]:
+    """The minimum-jerk time scaling ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵``, ``τ = t/T`` clipped to [0, 1],
+    and its rate ``ṡ = 30τ²(1 − τ)²/T`` (0 for ``t ≥ T``; ``T = 0`` gives ``s = 1``, ``ṡ = 0``)."""
+    done = (t >= duration) | (duration <= 0.0)
+    T = jnp.where(done, 1.0, duration)
+    tau = jnp.where(done, 1.0, jnp.maximum(t, 0.0) / T)
+    s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    s_dot = jnp.where(done, 0.0, 30.0 * tau * tau * (1.0 - tau) * (1.0 - tau) / T)
+    return s, s_dot
+
+
+def sclerp_track_c(gains, pose, goal, ctx):
+    dtype = pose[0].dtype
+    T = _gain(gains, "ref_duration", dtype, "sclerp_track")
+    if ctx is None or ctx.start is None or ctx.t is None:
+        raise InputError("'sclerp_track' needs the start pose and the time (context.start, .t)")
+    start = ctx.start
+    screw = dq.log_c(dq.error_c(goal, start))  # 2 ln(q̂_d ∘ q̂_0*), shortest path
+    s, s_dot = min_jerk(jnp.asarray(ctx.t, dtype), T)
+    ref = dq.mul_c(dq.exp_c(tuple(s * x for x in screw)), start)  # ScLERP(q̂_0, q̂_d, s)
+    feedback = proportional_c(gains, pose, ref)
+    return tuple(s_dot * x + f for x, f in zip(screw, feedback, strict=True))
+
+
+def _jacobian_cols(jacobian: Array) -> list:
+    return [tuple(jacobian[..., j, i] for j in range(6)) for i in range(jacobian.shape[-1])]
+
+
+def pose_jacobian(
+    pose: Float[ArrayLike, "*b 8"], jacobian: Float[ArrayLike, "*b 6 n"]
+) -> Float[Array, "*b 8 n"]:
+    """The pose Jacobian ``J_x = ∂vec8(x̂)/∂q`` (DQ Robotics' ``pose_jacobian``) from the flange
+    pose and the spatial Jacobian ``J_s``: column i is ``vec8(½ (u_i + ε p_i × u_i) ∘ x̂)``."""
+    pose = check_last_dim(pose, 8, "pose")
+    jacobian = jnp.asarray(jacobian, pose.dtype)
+    like = jnp.broadcast_arrays(pose[..., 0], jacobian[..., 0, 0])[0]
+    cols = pose_jacobian_c(_jacobian_cols(jacobian), unstack(pose))
+    return _matrix(cols, like)
+
+
+def _with_jacobian(law_c):
+    def law(gains, pose, goal, jacobian):
+        pose, goal = _inputs(pose, goal)
+        jacobian = jnp.asarray(jacobian, pose.dtype)
+        if jacobian.ndim < 2 or jacobian.shape[-2] != 6:
+            raise InputError(f"jacobian must have shape (..., 6, n), got {jacobian.shape}")
+        shape = jnp.broadcast_shapes(pose.shape[:-1], goal.shape[:-1], jacobian.shape[:-2])
+        pose = jnp.broadcast_to(pose, (*shape, 8))
+        goal = jnp.broadcast_to(goal, (*shape, 8))
+        jacobian = jnp.broadcast_to(jacobian, (*shape, *jacobian.shape[-2:]))
+        ctx = LawContext(cols=_jacobian_cols(jacobian))
+        return stack(law_c(gains, unstack(pose), unstack(goal), ctx))
+
+    return law
+
+
+def dqr_pose(
+    gains: Gains,
+    pose: Float[ArrayLike, "*b 8"],
+    goal: Float[ArrayLike, "*b 8"],
+    jacobian: Float[ArrayLike, "*b 6 n"],
+) -> Float[Array, "*b n"]:
+    """DQ Robotics' ``DQ_PseudoinverseController`` with ``ControlObjective.Pose``: one control
+    step ``compute_setpoint_control_signal(q, vec8(x_d))``,
+
+    ``q̇ = −k J_x⁺ vec8(x̂ − x̂_d)``, with ``J_x⁺ = pinv(J_x)`` (λ = 0) or
+    ``(J_xᵀJ_x + λ² I)⁻¹ J_xᵀ`` (λ > 0),
+
+    ``J_x`` the 8×n pose Jacobian (:func:`pose_jacobian`, from ``jacobian`` = ``J_s``). Returns
+    joint velocities ``(..., n)``. Gains: ``k`` (1/s), ``dqr_damping`` (λ, DQ Robotics'
+    ``set_damping``). The error is a difference of 8-vectors: it does not identify x̂ with −x̂.
+    """
+    return _with_jacobian(dqr_pose_c)(gains, pose, goal, jacobian)
+
+
+def dqr_pose_filtered(
+    gains: Gains,
+    pose: Float[ArrayLike, "*b 8"],
+    goal: Float[ArrayLike, "*b 8"],
+    jacobian: Float[ArrayLike, "*b 6 n"],
+) -> Float[Array, "*b n"]:
+    """DQ Robotics' ``DQ_NumericalFilteredPseudoinverseController`` (pose objective; Chiaverini
+    1997): with ``J_x = U Σ Vᵀ``,
+
+    ``q̇ = −k J_xᵀ (J_x J_xᵀ + λ² I + Σ_{i<rank, σ_i<ε} λ_i² u_i u_iᵀ)⁻¹ vec8(x̂ − x̂_d)``,
+    ``λ_i² = (1 − (σ_i/ε)²) λ_max²``,
+
+    i.e. ``q̇ = −k Σ_i v_i σ_i/(σ_i² + λ² + λ_i²) u_iᵀ e``. Gains: ``k``, ``dqr_damping`` (λ),
+    ``singular_region_size`` (ε), ``max_filtered_damping`` (λ_max). As in DQ Robotics, the filter
+    is applied only when ``rank J_x < min(8, n)``, which holds always for ``n ≥ 7`` (``rank ≤ 6``)
+    and never for a non-singular arm with ``n ≤ 6``; ``ε = 0`` or ``λ_max = 0`` is
+    :func:`dqr_pose`.
+    """
+    return _with_jacobian(dqr_pose_filtered_c)(gains, pose, goal, jacobian)
+
+
+def sclerp_track(
+    gains: Gains,
+    pose: Float[ArrayLike, "*b 8"],
+    goal: Float[ArrayLike, "*b 8"],
+    start: Float[ArrayLike, "*b 8"],
+    t: Float[ArrayLike, "*b"],
+) -> Float[Array, "*b 6"]:
+    """ScLERP trajectory tracking: the reference ``q̂_ref(t) = ScLERP(q̂_0, q̂_d, s(t))`` from the
+    start pose ``q̂_0`` to the goal in ``ref_duration`` T seconds (minimum-jerk ``s``,
+    :func:`min_jerk`), tracked with its twist as feed-forward and the proportional law (eq. 31) on
+    the error to the reference as feedback:
+
+    ``ξ = ṡ(t) · 2 ln(q̂_d ∘ q̂_0*) + proportional(k_r, k_t; q̂, q̂_ref(t))``
+
+    (spatial twist ``(ω, v_O)``, for ``J_s``; the reference's twist is the constant screw scaled by
+    ``ṡ``). After T the reference is the goal and the law is the proportional law. Gains: ``k_r``,
+    ``k_t`` (1/s), ``ref_duration`` (s, ≥ 0; 0: the proportional law).
+    """
+    pose, goal = _inputs(pose, goal)
+    start = check_last_dim(start, 8, "start").astype(pose.dtype)
+    t = jnp.asarray(t, pose.dtype)
+    shape = jnp.broadcast_shapes(pose.shape[:-1], goal.shape[:-1], start.shape[:-1], t.shape)
+    pose, goal, start = (jnp.broadcast_to(x, (*shape, 8)) for x in (pose, goal, start))
+    ctx = LawContext(t=jnp.broadcast_to(t, shape), start=unstack(start))
+    return stack(sclerp_track_c(gains, unstack(pose), unstack(goal), ctx))
+
+
 @dataclasses.dataclass(frozen=True)
 class Controller:
-    """A twist law with its metadata (hashable: usable as a static argument of ``jit``).
+    """A control law with its metadata (hashable: usable as a static argument of ``jit``).
 
     Attributes:
         name: registry name.
-        law: ``law(gains, pose, goal) -> (..., 6)``.
-        jacobian: ``"spatial"`` (the law returns ``(ω, v_O)``, solve with ``J_s``) or
-            ``"geometric"`` (``(ω, ṗ)``, solve with ``J_g``).
+        law: ``law(gains, pose, goal, *context) -> (..., 6)`` (a twist) or ``(..., n)`` (joint
+            velocities, ``jacobian="pose"``); ``context`` as named in :attr:`context`:
+            ``"jacobian"`` the spatial Jacobian ``(..., 6, n)``, ``"start"`` the start pose and
+            the time ``t`` (e.g. :func:`sclerp_track`).
+        jacobian: ``"spatial"`` (the law returns ``(ω, v_O)``, solve with ``J_s``),
+            ``"geometric"`` (``(ω, ṗ)``, solve with ``J_g``) or ``"pose"`` (the law returns the
+            joint velocities itself, from the 8×n pose Jacobian; the loop sends them unchanged).
         default_gains: the gains used when a name is missing (a dict of plain floats; do not
             mutate it).
         gain_names: the names the law reads, in a fixed order.
-        equation: the paper's equation number(s).
+        equation: the paper's equation number(s), or the source of a baseline.
         doc: one line on the law.
         components: the law in component form, ``(gains, pose, goal) -> 6-tuple`` with ``pose``
             and ``goal`` 8-tuples of arrays of the batch shape (structure of arrays; the rollout
-            calls it). ``None`` for a user law: :meth:`law_components` then wraps ``law``.
+            calls it), or ``(gains, pose, goal, context) -> tuple`` (a :class:`LawContext`) for a
+            law with a :attr:`context`. ``None`` for a user law: :meth:`law_components` then
+            wraps ``law``.
+        context: what the law reads besides pose and goal: ``()`` (the paper's laws),
+            ``("jacobian",)`` or ``("start",)`` (start pose and time since it).
     """
 
     name: str
-    law: Callable[[Gains, ArrayLike, ArrayLike], Array]
-    jacobian: Literal["spatial", "geometric"]
+    law: Callable[..., Array]
+    jacobian: Literal["spatial", "geometric", "pose"]
     default_gains: dict[str, float] = dataclasses.field(compare=False)
     gain_names: tuple[str, ...]
     equation: str = ""
     doc: str = ""
     components: Callable | None = None
+    context: tuple[str, ...] = ()
 
-    def __call__(self, gains: Gains, pose: ArrayLike, goal: ArrayLike) -> Array:
-        return self.law(gains, pose, goal)
+    def __call__(self, gains: Gains, pose: ArrayLike, goal: ArrayLike, *context) -> Array:
+        return self.law(gains, pose, goal, *context)
 
-    def law_components(self, gains: Gains, pose: tuple, goal: tuple) -> tuple:
-        """The law on component tuples (``components``, or ``law`` on stacked arrays)."""
+    def law_components(
+        self, gains: Gains, pose: tuple, goal: tuple, context: LawContext | None = None
+    ) -> tuple:
+        """The law on component tuples (``components``, or ``law`` on stacked arrays); ``context``
+        is read by a law with a :attr:`context` only."""
         if self.components is not None:
+            if self.context:
+                return self.components(gains, pose, goal, context)
             return self.components(gains, pose, goal)
-        return tuple(unstack(self.law(gains, stack(pose), stack(goal))))
+        if not self.context:
+            return tuple(unstack(self.law(gains, stack(pose), stack(goal))))
+        if context is None:
+            raise InputError(f"controller {self.name!r} needs a LawContext ({self.context})")
+        extra: list = []
+        if "jacobian" in self.context:
+            assert context.cols is not None, "the Jacobian columns (context.cols)"
+            like = jnp.broadcast_arrays(*pose)[0]
+            extra.append(_matrix(context.cols, like))
+        if "start" in self.context:
+            extra += [stack(context.start), context.t]
+        return tuple(unstack(self.law(gains, stack(pose), stack(goal), *extra)))
 
 
-def _make(name, law, jacobian, defaults, equation, doc) -> Controller:
+def _make(name, law, jacobian, defaults, equation, doc, context=()) -> Controller:
     return Controller(
         name=name,
         law=law,
@@ -423,10 +699,11 @@ def _make(name, law, jacobian, defaults, equation, doc) -> Controller:
         equation=equation,
         doc=doc,
         components=_COMPONENTS[name],
+        context=tuple(context),
     )
 
 
-_COMPONENTS = {
+_COMPONENTS: dict[str, Callable] = {
     "proportional": proportional_c,
     "bounded": bounded_c,
     "bounded_ratio": bounded_ratio_c,
@@ -434,11 +711,26 @@ _COMPONENTS = {
     "sjoberg": sjoberg_c,
     "cosine": cosine_c,
     "decoupled": decoupled_c,
+    "dqr_pose": dqr_pose_c,
+    "dqr_pose_filtered": dqr_pose_filtered_c,
+    "sclerp_track": sclerp_track_c,
 }
 
 
 _KT = {"k_r": 1.0, "k_t": 1.0}
 _BOUNDS = {"k_r": 1.0, "k_t": 1.0, "theta_mu": 0.1, "d_mu": 0.1}
+# DQ Robotics' own defaults are gain 0 and damping 0 (an unset controller); k = 1 /s like the
+# paper's laws, damping 0 (its pseudo-inverse). The filtered controller's values are those of DQ
+# Robotics' example of it (example_damped_numerical_filtered_controller: β = λ_max = 0.01,
+# ε = 0.001).
+_DQR = {"k": 1.0, "dqr_damping": 0.0}
+_DQR_FILTERED = {
+    "k": 1.0,
+    "dqr_damping": 0.01,
+    "singular_region_size": 0.001,
+    "max_filtered_damping": 0.01,
+}
+_SCLERP = {"k_r": 1.0, "k_t": 1.0, "ref_duration": 3.0}
 
 CONTROLLERS: Mapping[str, Controller] = MappingProxyType(
     {
@@ -467,10 +759,43 @@ CONTROLLERS: Mapping[str, Controller] = MappingProxyType(
             ),
             _make("cosine", cosine, "spatial", {"k": 1.0}, "47", "proportional twist cosine"),
             _make("decoupled", decoupled, "geometric", _KT, "40 (corrected)", "decoupled"),
+            _make(
+                "dqr_pose",
+                dqr_pose,
+                "pose",
+                _DQR,
+                "DQ Robotics DQ_PseudoinverseController",
+                "baseline: pseudo-inverse of the 8×n pose Jacobian on vec8(x − x_d)",
+                ("jacobian",),
+            ),
+            _make(
+                "dqr_pose_filtered",
+                dqr_pose_filtered,
+                "pose",
+                _DQR_FILTERED,
+                "DQ Robotics DQ_NumericalFilteredPseudoinverseController",
+                "baseline: numerically filtered pseudo-inverse (Chiaverini 1997)",
+                ("jacobian",),
+            ),
+            _make(
+                "sclerp_track",
+                sclerp_track,
+                "spatial",
+                _SCLERP,
+                "ScLERP reference + feed-forward + eq. 31",
+                "baseline: ScLERP trajectory (minimum jerk) tracked, twist feed-forward",
+                ("start",),
+            ),
         ]
     }
 )
 """The registered controllers by name."""
+
+PAPER_CONTROLLERS: tuple[str, ...] = tuple(n for n, c in CONTROLLERS.items() if not c.context)
+"""The paper's laws (twist laws of pose and goal only): ``dqjax sweep --controllers all``."""
+BASELINES: tuple[str, ...] = tuple(n for n in CONTROLLERS if n not in PAPER_CONTROLLERS)
+"""The baselines (``--controllers baselines``): DQ Robotics' two pseudo-inverse controllers and
+the ScLERP tracker."""
 
 
 def get_controller(name: str | Controller) -> Controller:

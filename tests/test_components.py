@@ -115,7 +115,7 @@ def test_metrics_array_forms(dtype):
     _same(metrics.line_deviation(line, p), metrics.line_deviation_c(line_c, unstack(p)))
 
 
-@pytest.mark.parametrize("name", list(controllers.CONTROLLERS))
+@pytest.mark.parametrize("name", list(controllers.PAPER_CONTROLLERS))  # baselines: test_baselines
 def test_controller_array_forms(name, dtype):
     pose, goal = _inputs(("dq", "dq"), dtype, seed=2)
     c = controllers.CONTROLLERS[name]

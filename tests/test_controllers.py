@@ -389,7 +389,8 @@ def test_error_screw_decomposition_matches_screw_parameters():
 
 
 def test_registry_and_controller_metadata():
-    assert set(C.CONTROLLERS) == set(NAMES)
+    assert set(C.PAPER_CONTROLLERS) == set(NAMES)  # the baselines: tests/test_baselines.py
+    assert set(C.CONTROLLERS) == set(NAMES) | set(C.BASELINES)
     for name in NAMES:
         c = C.get_controller(name)
         assert c.name == name

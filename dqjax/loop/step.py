@@ -48,8 +48,8 @@ import numpy as np
 from jax import Array, lax
 
 from dqjax import defaults, dq
-from dqjax._numerics import cross_c, fusion_boundaries, materialize, sarray, unstack
-from dqjax.controllers import Controller
+from dqjax._numerics import cross_c, fusion_boundaries, materialize, sadd, sarray, smul, unstack
+from dqjax.controllers import Controller, LawContext
 from dqjax.kinematics.api import spatial_to_geometric_c
 from dqjax.kinematics.dq_backend import kinematics_components
 from dqjax.kinematics.solve import robust_solve_components
@@ -68,6 +68,7 @@ __all__ = [
     "twist_to_joint_velocity",
     "law_twist",
     "solve_twist",
+    "law_command",
     "MAX_ANGLE",
     "MAX_RATE",
 ]
@@ -140,6 +141,9 @@ class Carry(NamedTuple):
     acc: A.Acc
     refs: A.References
     k: Array  # int32 iteration
+    # (start pose 8 × (B,), start time (B,)) of the current goal's motion: only when a law reads
+    # it (Controller.context "start", e.g. sclerp_track); None otherwise (no change to the program)
+    segment: Any = None
 
 
 class StepOutput(NamedTuple):
@@ -253,6 +257,85 @@ def twist_to_joint_velocity(
     return q_dot, v_origin, v_flange
 
 
+def needs_start(cfg: StepConfig) -> bool:
+    """Whether a law of ``cfg`` reads the start of the current goal's motion (and the time)."""
+    return any("start" in c.context for c in cfg.controllers)
+
+
+def _joint_twist(cols: list, q_dot: tuple) -> tuple:
+    """``J_s q̇ = (ω, v_O)`` (6-tuple) of joint velocities ``q_dot`` (n-tuple; the columns may
+    hold structural values, ``dqjax._numerics.smul``)."""
+    like = q_dot[0]
+    return tuple(
+        sarray(sadd(*(smul(col[j], qd) for col, qd in zip(cols, q_dot, strict=True))), like)
+        for j in range(6)
+    )
+
+
+def _select(law, values: list):
+    """Per row the entry of its law (``values[i]`` a pytree; element-wise selection)."""
+    flat = [jax.tree.leaves(v) for v in values]
+    chosen = list(flat[0])
+    for i in range(1, len(values)):
+        here = law == i
+        chosen = [jnp.where(here, x, y) for x, y in zip(flat[i], chosen, strict=True)]
+    return jax.tree.unflatten(jax.tree.structure(values[0]), chosen)
+
+
+def law_command(
+    cfg: StepConfig,
+    params: StepParams,
+    pose: tuple,
+    goal: tuple,
+    p: tuple,
+    cols: list,
+    context: LawContext | None = None,
+) -> tuple[tuple, tuple, tuple, Array]:
+    """Each row's command: the twist ``(ω, v_O, ṗ)`` and the joint velocities ``(n, B)``.
+
+    A twist law's twist is solved (:func:`solve_twist`); a law with ``jacobian="pose"`` (DQ
+    Robotics' controllers) gives the joint velocities itself, which are sent unchanged, and its
+    twist is the one they realise, ``J_s q̇`` (for the command metrics). With only twist laws of
+    pose and goal (the paper's laws) this is :func:`law_twist` then :func:`solve_twist`, exactly
+    the program of earlier versions. With several laws every law runs on every row and each row
+    keeps its own law's twist and joint velocities (the twist solve runs once, for all rows, if
+    any law needs it)."""
+    ctrls = cfg.controllers
+    solve_kw: dict[str, Any] = dict(
+        solve_frame=cfg.solve_frame,
+        scheme=cfg.damping_scheme,
+        epsilon=params.epsilon,
+        lambda2_max=params.lambda2_max,
+    )
+    if not any(c.jacobian == "pose" or c.context for c in ctrls):
+        with jax.named_scope("law"):
+            omega, v_origin, v_flange = law_twist(ctrls, params.gains, params.law, pose, goal, p)
+        with jax.named_scope("solve"):
+            q_dot_cmd = solve_twist(cols, p, omega, v_origin, v_flange, params.damping, **solve_kw)
+        return omega, v_origin, v_flange, q_dot_cmd
+    with jax.named_scope("law"):
+        twists, joint = [], {}
+        for i, c in enumerate(ctrls):
+            out = c.law_components(params.gains, pose, goal, context)
+            if c.jacobian == "pose":
+                q_dot = materialize(tuple(out))
+                joint[i] = jnp.stack(q_dot)
+                twists.append(_both_frames(_joint_twist(cols, q_dot), "spatial", p))
+            else:
+                twists.append(_both_frames(tuple(out), c.jacobian, p))
+        omega, v_origin, v_flange = materialize(
+            twists[0] if len(ctrls) == 1 else _select(params.law, twists)
+        )
+    with jax.named_scope("solve"):
+        if len(joint) < len(ctrls):  # some law gives a twist: solve every row's twist
+            q_dot_cmd = solve_twist(cols, p, omega, v_origin, v_flange, params.damping, **solve_kw)
+        else:
+            q_dot_cmd = joint.pop(0) if len(ctrls) == 1 else jnp.zeros_like(joint[0])
+        for i, q_dot in joint.items():
+            q_dot_cmd = jnp.where(params.law == i, q_dot, q_dot_cmd)
+    return omega, v_origin, v_flange, q_dot_cmd
+
+
 def _flag(info: Any, name: str, like: Array) -> Array:
     """Joints flagged ``name`` in a plant's ``info`` (dict or attributes), summed per trial."""
     value = info.get(name) if isinstance(info, Mapping) else getattr(info, name, None)
@@ -276,12 +359,16 @@ def init_carry(
     acc = A.init(q0_t, ~finite, horizon, cfg.objective)
     shapes = jax.eval_shape(A.references, goal_final, goal_final)
     refs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    segment = None
+    if needs_start(cfg):  # set from the first sample (step, k = 0)
+        segment = (tuple(jnp.zeros((B,), dtype) for _ in range(8)), jnp.zeros((B,), dtype))
     carry = Carry(
         state=cfg.plant.init(q0_t, joint_axis=0),
         goal_index=jnp.zeros((B,), jnp.int32),
         acc=acc,
         refs=refs,
         k=jnp.asarray(0, jnp.int32),
+        segment=segment,
     )
     return carry, goal_final
 
@@ -325,7 +412,8 @@ def step(
     Returns:
         ``(carry, output)``: the state after the iteration and the sampled values.
     """
-    state, index, acc, refs, k = carry
+    state, index, acc, refs, k = carry.state, carry.goal_index, carry.acc, carry.refs, carry.k
+    index_before = index
     dtype = state.q.dtype
     q = state.q  # (n, B)
     like = q[0]
@@ -344,23 +432,17 @@ def step(
     else:
         goal_k = goal_final
     p = dq.translation_c(pose)
-    with jax.named_scope("law"):
-        omega, v_origin, v_flange = law_twist(
-            cfg.controllers, params.gains, params.law, pose, goal_k, p
-        )
-    with jax.named_scope("solve"):
-        q_dot_cmd = solve_twist(
-            cols,
-            p,
-            omega,
-            v_origin,
-            v_flange,
-            params.damping,
-            solve_frame=cfg.solve_frame,
-            scheme=cfg.damping_scheme,
-            epsilon=params.epsilon,
-            lambda2_max=params.lambda2_max,
-        )
+    segment, context = carry.segment, None
+    if segment is not None:  # the current goal's motion began at k = 0 or at the last switch
+        reset = k == 0
+        if cfg.sequence:
+            reset = reset | (index != index_before)
+        start = tuple(jnp.where(reset, a, b) for a, b in zip(pose, segment[0], strict=True))
+        segment = (start, jnp.where(reset, t_k, segment[1]))
+        context = LawContext(cols=cols, t=t_k - segment[1], start=start)
+    elif any(c.context for c in cfg.controllers):
+        context = LawContext(cols=cols)
+    omega, v_origin, v_flange, q_dot_cmd = law_command(cfg, params, pose, goal_k, p, cols, context)
     with jax.named_scope("plant"):
         new_state, info = cfg.plant.step(params.plant, state, q_dot_cmd, params.dt, joint_axis=0)
         new_state, info = materialize((new_state, info))
@@ -405,7 +487,9 @@ def step(
         bad = materialize(acc.diverged | ~ok | (active & ~ok_cmd))
         new_acc = new_acc._replace(diverged=bad)
         new_state = jax.tree.map(lambda a, b_: jnp.where(active, a, b_), new_state, state)
-        old = (state, carry.goal_index, acc._replace(diverged=bad))
-        new_state, index, new_acc = A.freeze(bad, old, (new_state, index, new_acc))
+        old = (state, carry.goal_index, acc._replace(diverged=bad), carry.segment)
+        new_state, index, new_acc, segment = A.freeze(
+            bad, old, (new_state, index, new_acc, segment)
+        )
     out = StepOutput(q=q, pose=pose, err_norm=err.screw)
-    return Carry(new_state, index, new_acc, refs, k + 1), out
+    return Carry(new_state, index, new_acc, refs, k + 1, segment), out
