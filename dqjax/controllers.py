@@ -31,6 +31,13 @@ sign, as the shortest-path error does).
 Bounds use ``min`` written as an element-wise ``where``; at the kink (``k_r θ_e = θ_μ``) the
 gradient of the unsaturated branch is used.
 
+Baselines (``BASELINES``; ``docs/controllers.md``, "Baselines"): DQ Robotics' pseudo-inverse
+controllers with the pose objective, :func:`dqr_pose` and :func:`dqr_pose_filtered`, which return
+joint velocities from the 8×n pose Jacobian (``Controller.jacobian == "pose"``; the loop sends them
+unchanged), and :func:`sclerp_track`, a ScLERP reference tracked with feed-forward and the
+proportional law. They read more than the pose and the goal (``Controller.context``,
+:class:`LawContext`): the Jacobian, or the start of the motion and the time.
+
 Equation numbers refer to the paper (Abaunza et al., Control Eng. Practice 128, 2022) as corrected
 by ``shared/design/math.md`` (§4–5).
 """

@@ -578,7 +578,8 @@ def rollout(
     Args:
         model: the kinematic chain (``dqjax.kinematics.panda()`` or ``chain_from_mujoco``).
         controller: a registered name (``"proportional"``, ``"bounded"``, ``"bounded_ratio"``,
-            ``"sjoberg"``, ``"cosine"``, ``"decoupled"``) or a ``Controller``; or a sequence of
+            ``"sjoberg"``, ``"cosine"``, ``"decoupled"``; the baselines ``"dqr_pose"``,
+            ``"dqr_pose_filtered"``, ``"sclerp_track"``) or a ``Controller``; or a sequence of
             them, with ``controller_index`` saying which one each trial runs: one compiled
             program for all of them (``dqjax.loop.step``, "Several laws in one program").
         gains: dict of gains (missing ones take the controller's defaults); each value a scalar or
