@@ -73,14 +73,15 @@ def _loop_kwargs(loop: str) -> dict:
 
 
 def _laws(controller: str, batch: int) -> tuple:
-    """``(controller argument, controller_index)`` of a row: ``"mixed"`` is every registered law
-    in one program, rows interleaved (``dqjax.rollout`` with several controllers, as a sweep runs
-    them), to compare its per-step cost with a single law's."""
+    """``(controller argument, controller_index)`` of a row: ``"mixed"`` is every law of the paper
+    (``PAPER_CONTROLLERS``; not the baselines) in one program, rows interleaved
+    (``dqjax.rollout`` with several controllers, as a sweep runs them), to compare its per-step
+    cost with a single law's."""
     if controller != "mixed":
         return controller, None
-    from dqjax.controllers import CONTROLLERS
+    from dqjax.controllers import PAPER_CONTROLLERS
 
-    laws = tuple(CONTROLLERS)
+    laws = PAPER_CONTROLLERS
     return laws, np.arange(batch) % len(laws)
 
 

@@ -35,6 +35,7 @@ EXPERIMENTS = (
     "gain_tuning",
     "theory_checks",
     "panda_limits",
+    "baselines",
 )
 
 

@@ -103,6 +103,23 @@ def test_statistical_sweep(tmp_path):
     assert (out / "deviation_vs_gain.png").is_file()
 
 
+def test_baselines(tmp_path):
+    """The paper's laws against DQ Robotics' controllers and ScLERP tracking, one program: the
+    ScLERP tracker keeps to its screw path from the first step (its reference is that screw);
+    DQ Robotics' controllers, which close the loop on the 8 numbers of the pose, keep to neither
+    the screw nor the line."""
+    out, res = _run("baselines", tmp_path)
+    table = pd.read_parquet(out / "results.parquet")
+    names = ["proportional", "decoupled", "dqr_pose", "dqr_pose_filtered", "sclerp_track"]
+    assert list(dict.fromkeys(table["controller"])) == names
+    assert len(table) == 4 * 5
+    med = table.groupby("controller")[["max_dev_screw", "max_dev_line"]].median()
+    assert med.loc["sclerp_track", "max_dev_screw"] < 1e-4
+    for dqr in ("dqr_pose", "dqr_pose_filtered"):
+        assert med.loc[dqr].min() > 10 * med.loc["sclerp_track", "max_dev_screw"]
+    assert "| dqr_pose |" in (out / "table.md").read_text()
+
+
 def test_dqjax_figures_runs_a_selection(tmp_path, capsys):
     code = cli.main(["figures", "--quick", "--only", "helical", "--out", str(tmp_path),
                      "--no-progress"])  # fmt: skip
