@@ -42,6 +42,10 @@ CONTROLLER_COLORS = {
     "sjoberg": "tab:purple",
     "cosine": "tab:orange",
     "decoupled": "tab:red",
+    # the baselines (dqjax.controllers.BASELINES)
+    "dqr_pose": "tab:gray",
+    "dqr_pose_filtered": "tab:brown",
+    "sclerp_track": "tab:cyan",
 }
 _LINESTYLES = ["-", "--", ":", "-."]
 DPI = 110
