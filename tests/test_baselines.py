@@ -108,7 +108,7 @@ def _dqr_controller(robot, cls, gains):
 def test_dqrobotics_panda_is_the_shipped_chain(chain):
     """Same pose (the same sign, not only the same pose) and the same pose Jacobian."""
     robot = _dqr_panda()
-    q, pose, J_s, _ = _cases(n=16, seed=1)
+    q, pose, J_s, _ = _cases(seed=1)
     J_x = np.asarray(_pose_jacobian(pose, J_s))
     for i in range(len(q)):
         np.testing.assert_allclose(dqrobotics.vec8(robot.fkm(q[i])), pose[i], atol=1e-13)
@@ -207,16 +207,17 @@ def _reference(J, e, gains, filtered):
     + [("dqr_pose_filtered", g) for g in DQR_FILTERED[1:3]],
 )  # fmt: skip
 def test_against_numpy_reference_of_the_formulas(chain, name, gains):
-    q, pose, J_s, goal = _cases(n=16, seed=3)
+    q, pose, J_s, goal = _cases(seed=3)
     J_x = np.asarray(_pose_jacobian(pose, J_s))
     ours = _law(name, gains, pose, goal, J_s)
     for i in range(len(q)):
         want = _reference(J_x[i], pose[i] - goal[i], gains, name == "dqr_pose_filtered")
-        np.testing.assert_allclose(ours[i], want, rtol=0, atol=1e-10)
+        # q̇ reaches 100 rad/s on some of these goals: 1e-10 absolute, or 1e-11 relative
+        np.testing.assert_allclose(ours[i], want, rtol=1e-11, atol=1e-10)
 
 
 def test_pose_jacobian_is_the_derivative_of_vec8(chain):
-    q, pose, J_s, _ = _cases(n=4, seed=4)
+    q, pose, J_s, _ = _cases(seed=4)
     h = 1e-5
     fd = np.stack(
         [
@@ -234,7 +235,7 @@ def test_pose_jacobian_is_the_derivative_of_vec8(chain):
 
 def test_filtered_differs_from_plain_only_inside_the_singular_region(chain):
     """ε below every singular value: the filtered controller is the plain one (same λ)."""
-    _, pose, J_s, goal = _cases(n=8, seed=5)
+    _, pose, J_s, goal = _cases(seed=5)
     g = {"k": 1.0, "dqr_damping": 0.01}
     plain = _law("dqr_pose", g, pose, goal, J_s)
     f = "dqr_pose_filtered"
@@ -266,17 +267,17 @@ def test_min_jerk_profile():
 def test_sclerp_track_on_its_reference_is_the_feed_forward(chain):
     """At the reference pose the feedback vanishes: the twist is ṡ · 2 ln(q̂_d ∘ q̂_0*); with
     ``ref_duration = 0`` the law is the proportional law."""
-    _, start, _, goal = _cases(n=6, seed=6)
+    _, start, _, goal = _cases(seed=6)
     goal = np.asarray(dq.shortest(goal))
     gains = {"k_r": 1.5, "k_t": 0.7, "ref_duration": 2.0}
-    t = np.array([0.0, 0.3, 0.9, 1.0, 1.7, 2.5])
+    t = np.linspace(0.0, 2.5, len(goal))
     s, s_dot = C.min_jerk(jnp.asarray(t), 2.0)
-    ref = dq.sclerp(start, goal, s)
-    xi = C.sclerp_track(gains, ref, goal, start, t)
-    screw = dq.log(dq.error(goal, start))
+    ref = jax.jit(dq.sclerp)(start, goal, s)
+    xi = _law("sclerp_track", gains, ref, goal, start, t)
+    screw = jax.jit(lambda g, p: dq.log(dq.error(g, p)))(goal, start)
     np.testing.assert_allclose(xi, np.asarray(s_dot)[:, None] * screw, atol=1e-12)
-    prop = C.proportional({"k_r": 1.5, "k_t": 0.7}, start, goal)
-    zero = C.sclerp_track({**gains, "ref_duration": 0.0}, start, goal, start, t)
+    prop = jax.jit(C.proportional)({"k_r": 1.5, "k_t": 0.7}, start, goal)
+    zero = _law("sclerp_track", {**gains, "ref_duration": 0.0}, start, goal, start, t)
     np.testing.assert_allclose(zero, prop, atol=1e-14)
 
 
