@@ -728,7 +728,7 @@ _KT = {"k_r": 1.0, "k_t": 1.0}
 _BOUNDS = {"k_r": 1.0, "k_t": 1.0, "theta_mu": 0.1, "d_mu": 0.1}
 # DQ Robotics' own defaults are gain 0 and damping 0 (an unset controller); k = 1 /s like the
 # paper's laws, damping 0 (its pseudo-inverse). The filtered controller's values are those of DQ
-# Robotics' example of it (example_damped_numerical_filtered_controller: β = λ_max = 0.01,
+# Robotics' MATLAB example of it (example_damped_numerical_filtered_controller: β = λ_max = 0.01,
 # ε = 0.001).
 _DQR = {"k": 1.0, "dqr_damping": 0.0}
 _DQR_FILTERED = {
