@@ -134,7 +134,7 @@ def _core(chain, gains, q0, goal, scalars, plant_params, law, *, static: _Static
             gains, plant_params, dt, tol_pos, tol_rot, damping, goal_tol, epsilon, lambda2_max, law
         )
         N = static.steps
-        carry, goal_final = init_carry(cfg, q0, goal, params, N)
+        carry, goal_final = init_carry(cfg, chain, q0, goal, params, N)
         B, n = q0.shape
         r = static.record_every
         rec0 = None

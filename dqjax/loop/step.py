@@ -45,7 +45,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array, lax
+from jax import Array
 
 from dqjax import defaults, dq
 from dqjax._numerics import cross_c, fusion_boundaries, materialize, sadd, sarray, smul, unstack
@@ -345,10 +345,13 @@ def _flag(info: Any, name: str, like: Array) -> Array:
 
 
 def init_carry(
-    cfg: StepConfig, q0: Array, goal: Array, params: StepParams, steps: int
+    cfg: StepConfig, chain, q0: Array, goal: Array, params: StepParams, steps: int
 ) -> tuple[Carry, tuple]:
     """The carry before iteration 0 for ``q0 (B, n)`` and ``goal (B, 8)`` or ``(B, K, 8)``;
-    returns ``(carry, goal_final)`` with ``goal_final`` the metrics' goal (8-tuple)."""
+    returns ``(carry, goal_final)`` with ``goal_final`` the metrics' goal (8-tuple).
+
+    The reference paths start at the start pose, computed here once (a ``lax.cond`` on ``k == 0``
+    inside the step cost the GPU a conditional, and the fusions around it, at every step)."""
     dtype = q0.dtype
     B = q0.shape[0]
     goal_final = unstack(goal[:, -1, :] if cfg.sequence else goal)
@@ -357,8 +360,9 @@ def init_carry(
     finite = finite & functools.reduce(jnp.logical_and, [jnp.isfinite(x) for x in goal_final])
     horizon = jnp.asarray(steps, dtype) * params.dt
     acc = A.init(q0_t, ~finite, horizon, cfg.objective)
-    shapes = jax.eval_shape(A.references, goal_final, goal_final)
-    refs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    like = q0_t[0]
+    pose0, _ = kinematics(chain, tuple(q0_t), cfg)
+    refs = A.references(tuple(sarray(x, like) for x in pose0), goal_final)
     segment = None
     if needs_start(cfg):  # set from the first sample (step, k = 0)
         segment = (tuple(jnp.zeros((B,), dtype) for _ in range(8)), jnp.zeros((B,), dtype))
@@ -421,7 +425,6 @@ def step(
     with jax.named_scope("kinematics"):
         pose, cols = kinematics(chain, tuple(q), cfg)
         pose = tuple(sarray(x, like) for x in pose)
-    refs = lax.cond(k == 0, lambda: A.references(pose, goal_final), lambda: refs)
     t_k = k.astype(dtype) * params.dt
     active = k < steps  # the last iteration only samples
     if cfg.sequence:
