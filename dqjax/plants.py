@@ -70,6 +70,8 @@ __all__ = [
     "PandaState",
     "rate_limit",
     "RATE_LIMIT_MODES",
+    "position_velocity_bounds",
+    "BRAKE_FRACTION",
     "get_plant",
     "PLANTS",
     "DEFAULT_DT",
@@ -325,16 +327,103 @@ class PandaState:
 
 RATE_LIMIT_MODES = ("scale", "clip")
 
+BRAKE_FRACTION = 0.5
+"""``f``: the ``panda`` plant brakes before a position limit at ``a_b = f·a_max`` (at most).
 
-def _accel_bounds(v_last, a_last, v_max, a_max, j_max, dt):
-    """libfranka's "safe" acceleration interval of the next step: ``(j_max/a_max)(±v_max − v_last)``
-    clipped to ``±a_max``. Where a model has no acceleration or jerk limit (``inf``) the gain
-    ``j_max/a_max`` is replaced by ``1/dt`` (the velocity limit reached in one step)."""
+The rest, ``(1 − f) a_max``, is the margin that lets the jerk-limited limiter follow the braking
+bound from any state (see :func:`position_velocity_bounds`)."""
+
+
+def position_velocity_bounds(q, lower, upper, a_max, j_max, fraction: float = BRAKE_FRACTION):
+    """The joint-velocity bounds ``(v_lo(q), v_hi(q))`` that brake a joint before its position
+    limits, and the gain ``g_p`` with which the rate limiter approaches them.
+
+    With ``d = max(upper − q, 0)`` the distance to the upper limit, ``a_b = f a_max`` and
+    ``c = 4 a_b / g_p``::
+
+        v_hi(q) = sqrt(2 a_b d + c²) − c,      g_p = j_max / (a_max + a_b)
+
+    (and ``v_lo(q) = −(sqrt(2 a_b d_lo + c²) − c)``, ``d_lo = max(q − lower, 0)``). A joint that
+    moves at ``v_hi`` decelerates at ``a_b v/(v + c) ≤ a_b`` and stops at the limit: far from it
+    the bound is the constant-deceleration profile ``sqrt(2 a_b d)``; near it (``d ≪ c²/a_b``) it
+    is linear, ``v_hi ≈ (g_p/4) d``, so that the limiter's first-order approach (gain ``g_p``)
+    to it is critically damped, ``d̈ + g_p ḋ + (g_p²/4) d = 0``: the joint creeps to the limit
+    without crossing it. ``c > 0`` also keeps the square root away from 0 (finite gradients at
+    ``d = 0`` without a double where).
+
+    The gain: libfranka's safe interval approaches a velocity bound ``V`` with the acceleration
+    ``(j_max/a_max)(V − v)``, whose jerk is ``(j_max/a_max)(V̇ − a)``. For a constant ``V``
+    (libfranka's velocity limit) that is at most ``j_max`` for ``|a| ≤ a_max``; for a bound that
+    falls at up to ``a_b`` while the joint still accelerates at ``a_max`` it would be
+    ``j_max (1 + f)``. With ``g_p = j_max/(a_max + a_b)`` it is at most ``j_max`` again (``|V̇| ≤
+    a_b`` along the motion, since ``v`` stays below ``v_hi + c/4``). The plant hands the bounds
+    to :func:`rate_limit` as the velocity limits ``v + (g_p a_max/j_max)(v_hi(q) − v)`` (capped
+    at ``±v_max``), which the limiter's gain ``j_max/a_max`` turns into ``g_p (v_hi(q) − v)``.
+
+    Args:
+        q: joint angles, broadcasting against the per-joint ``lower``, ``upper``, ``a_max``,
+            ``j_max``.
+        fraction: ``f`` (0 < f ≤ 1).
+
+    Returns:
+        ``(v_lo, v_hi, g_p)``.
+    """
+    a_b = fraction * a_max
+    g_p = j_max / (a_max + a_b)
+    c = 4.0 * a_b / g_p
+    c2, two_ab = c * c, 2.0 * a_b
+    v_hi = jnp.sqrt(two_ab * jnp.maximum(upper - q, 0.0) + c2) - c
+    v_lo = c - jnp.sqrt(two_ab * jnp.maximum(q - lower, 0.0) + c2)
+    return v_lo, v_hi, g_p
+
+
+def _accel_bounds(v_last, v_lo, v_hi, a_max, j_max, dt):
+    """libfranka's "safe" acceleration interval of the next step: ``(j_max/a_max)(V − v_last)``
+    for the velocity bounds ``V = v_lo, v_hi``, clipped to ``±a_max``. Where a model has no
+    acceleration or jerk limit (``inf``) the gain ``j_max/a_max`` is replaced by ``1/dt`` (the
+    velocity limit reached in one step)."""
     finite = jnp.isfinite(a_max) & jnp.isfinite(j_max)
     gain = jnp.where(finite, j_max / jnp.where(finite, a_max, 1.0), 1.0 / dt)
-    safe_max = jnp.minimum(gain * (v_max - v_last), a_max)
-    safe_min = jnp.maximum(gain * (-v_max - v_last), -a_max)
+    safe_max = jnp.minimum(gain * (v_hi - v_last), a_max)
+    safe_min = jnp.maximum(gain * (v_lo - v_last), -a_max)
     return safe_min, safe_max
+
+
+def _limit(q_dot_cmd, v_last, a_last, safe_min, safe_max, j_dt, dt, mode: str, axis: int):
+    """The rate limiter of :func:`rate_limit` given the safe acceleration interval and
+    ``j_dt = j_max·dt``, written on velocities (``v_last + a·dt`` for each acceleration bound ``a``)
+    so that it needs no division by ``dt``: where no bound binds the output is the command itself.
+    """
+    w = v_last + a_last * dt  # the velocity at the last acceleration
+    jerk_lo, jerk_hi = w - j_dt * dt, w + j_dt * dt
+    safe_lo, safe_hi = v_last + safe_min * dt, v_last + safe_max * dt
+    if mode == "clip":
+        # libfranka's order: the jerk limit, then the safe interval, its lower bound last
+        v_j = jnp.maximum(jnp.minimum(q_dot_cmd, jerk_hi), jerk_lo)
+        v_out = jnp.maximum(jnp.minimum(v_j, safe_hi), safe_lo)
+        return v_out, v_out != q_dot_cmd
+    if mode != "scale":
+        raise InputError(f"rate-limit mode must be one of {RATE_LIMIT_MODES}, got {mode!r}")
+    lo_v, hi_v = jnp.maximum(jerk_lo, safe_lo), jnp.minimum(jerk_hi, safe_hi)
+    pos, neg = q_dot_cmd > 0, q_dot_cmd < 0
+    moving = pos | neg
+    r = 1.0 / jnp.where(moving, q_dot_cmd, 1.0)  # one division per joint, two products
+    lo_s, hi_s = lo_v * r, hi_v * r
+    big = jnp.asarray(jnp.inf, q_dot_cmd.dtype)
+    s_up = jnp.where(pos, hi_s, jnp.where(neg, lo_s, big))
+    zero_ok = (lo_v <= 0) & (hi_v >= 0)
+    s_dn = jnp.where(pos, lo_s, jnp.where(neg, hi_s, jnp.where(zero_ok, -big, big)))
+    s_hi = jnp.min(s_up, axis=axis, keepdims=True)
+    s_lo = jnp.maximum(jnp.max(s_dn, axis=axis, keepdims=True), 0.0)
+    feasible = (s_lo <= s_hi) & jnp.all(lo_v <= hi_v, axis=axis, keepdims=True)
+    # the feasible factor closest to 1 (s > 1 where the arm cannot decelerate as fast as the
+    # command does); infeasible: the value between the two bounds closest to 1
+    s = jnp.where(feasible, jnp.clip(1.0, s_lo, s_hi), jnp.clip(1.0, s_hi, s_lo))
+    v_scaled = s * q_dot_cmd
+    # Infeasible: the joints that cannot follow ``s q̇_cmd`` within one step are limited on their
+    # own (the others follow it), so the direction is kept as closely as the jerk allows.
+    v_out = jnp.where(feasible, v_scaled, jnp.clip(v_scaled, lo_v, hi_v))
+    return v_out, v_out != q_dot_cmd
 
 
 def rate_limit(
@@ -347,16 +436,23 @@ def rate_limit(
     dt,
     mode: str = "scale",
     axis: int = -1,
+    *,
+    v_min=None,
 ) -> tuple[Array, Array]:
     """Rate-limit a joint-velocity command like libfranka's ``limitRate`` (rate_limiting.cpp).
 
     Per joint, with ``a = (q̇_cmd − v_last)/dt`` and jerk ``(a − a_last)/dt``:
 
     1. the jerk is clipped to ``±j_max``: ``a_j = a_last + clip(jerk) dt``;
-    2. ``a_j`` is clipped to the safe interval ``[max((j/a)(−v_max − v_last), −a_max),
+    2. ``a_j`` is clipped to the safe interval ``[max((j/a)(v_min − v_last), −a_max),
        min((j/a)(v_max − v_last), a_max)]`` (upper bound first, then the lower one), which brakes
        the approach to the velocity limit within the jerk limit;
     3. the output is ``v_last + a_out dt`` (the command itself where nothing was clipped).
+
+    ``v_min`` defaults to ``−v_max``; asymmetric bounds (libfranka ≥ 0.9's
+    ``limitRate(upper, lower, ...)``) are how the ``panda`` plant brakes before a position limit
+    (:func:`position_velocity_bounds`). The computation is done on velocities (step 3 applied to
+    each bound), so it needs no division by ``dt``; the result is libfranka's up to rounding.
 
     ``mode="clip"`` is that, joint by joint. ``mode="scale"`` keeps the direction: the output is
     ``s q̇_cmd`` with the ``s ≥ 0`` closest to 1 for which every joint's ``s q̇_cmd`` passes steps
@@ -370,46 +466,19 @@ def rate_limit(
     Args:
         q_dot_cmd, v_last, a_last: the command and the last commanded velocity and acceleration,
             joints along ``axis``.
-        v_max, a_max, j_max: per-joint limits broadcasting against them.
+        v_max, a_max, j_max: per-joint limits broadcasting against them (``v_max``: the upper
+            velocity bound).
         dt: the period (s), broadcasting.
+        v_min: the lower velocity bound (default ``−v_max``), broadcasting.
 
     Returns:
         ``(v_out, rate_limited)``: the limited command and the per-joint flag "changed".
     """
-    a_req = (q_dot_cmd - v_last) / dt
-    jerk = (a_req - a_last) / dt
-    a_j = a_last + jnp.clip(jerk, -j_max, j_max) * dt
-    safe_min, safe_max = _accel_bounds(v_last, a_last, v_max, a_max, j_max, dt)
-    a_out = jnp.maximum(jnp.minimum(a_j, safe_max), safe_min)
-    clipped = a_out != a_req
-    v_clip = jnp.where(clipped, v_last + a_out * dt, q_dot_cmd)
-    if mode == "clip":
-        return v_clip, v_clip != q_dot_cmd
-    if mode != "scale":
+    if mode not in RATE_LIMIT_MODES:
         raise InputError(f"rate-limit mode must be one of {RATE_LIMIT_MODES}, got {mode!r}")
-    lo_a = jnp.maximum(a_last - j_max * dt, safe_min)
-    hi_a = jnp.minimum(a_last + j_max * dt, safe_max)
-    lo_v, hi_v = v_last + lo_a * dt, v_last + hi_a * dt
-    pos, neg = q_dot_cmd > 0, q_dot_cmd < 0
-    moving = pos | neg
-    c = jnp.where(moving, q_dot_cmd, 1.0)
-    big = jnp.asarray(jnp.inf, q_dot_cmd.dtype)
-    s_up = jnp.where(pos, hi_v / c, jnp.where(neg, lo_v / c, big))
-    zero_ok = (lo_v <= 0) & (hi_v >= 0)
-    s_dn = jnp.where(pos, lo_v / c, jnp.where(neg, hi_v / c, jnp.where(zero_ok, -big, big)))
-    s_hi = jnp.min(s_up, axis=axis, keepdims=True)
-    s_lo = jnp.maximum(jnp.max(s_dn, axis=axis, keepdims=True), 0.0)
-    feasible = (s_lo <= s_hi) & jnp.all(lo_a <= hi_a, axis=axis, keepdims=True)
-    # the feasible factor closest to 1 (s > 1 where the arm cannot decelerate as fast as the
-    # command does); infeasible: the value between the two bounds closest to 1
-    s = jnp.where(feasible, jnp.clip(1.0, s_lo, s_hi), jnp.clip(1.0, s_hi, s_lo))
-    v_scaled = jnp.where(s != 1.0, s * q_dot_cmd, q_dot_cmd)
-    # Infeasible: the joints that cannot follow ``s q̇_cmd`` within one step are limited on their
-    # own (the others follow it), so the direction is kept as closely as the jerk allows.
-    v_fix = jnp.clip(v_scaled, lo_v, hi_v)
-    v_fix = jnp.where(v_fix == v_scaled, v_scaled, v_fix)
-    v_out = jnp.where(feasible, v_scaled, v_fix)
-    return v_out, v_out != q_dot_cmd
+    v_lo = -v_max if v_min is None else v_min
+    safe_min, safe_max = _accel_bounds(v_last, v_lo, v_max, a_max, j_max, dt)
+    return _limit(q_dot_cmd, v_last, a_last, safe_min, safe_max, j_max * dt, dt, mode, axis)
 
 
 def _init_panda(chain, q0, *, joint_axis: int = -1) -> PandaState:
@@ -421,10 +490,12 @@ def _init_panda(chain, q0, *, joint_axis: int = -1) -> PandaState:
 def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
     """A Panda that could really make the motion (see the module docstring).
 
-    Per step: ``u, a = rate_limit(q̇_cmd, v_cmd, a_cmd)`` (libfranka's ``limitRate``, ``mode``
-    ``"scale"``: direction kept, default; ``"clip"``: per joint); the joints follow ``u`` exactly
-    (``τ = 0``) or through the first-order lag ``τ q̈ = u − q̇`` (as :func:`first_order_lag`); a
-    joint that would cross a position limit is stopped at the limit (``limit_hit``). The state
+    Per step: the position-dependent velocity bounds ``[v_lo(q), v_hi(q)]`` that brake each joint
+    before its position limits (:func:`position_velocity_bounds`); ``u, a = rate_limit(q̇_cmd,
+    v_cmd, a_cmd)`` (libfranka's ``limitRate`` with those bounds, ``mode`` ``"scale"``: direction
+    kept, default; ``"clip"``: per joint); the joints follow ``u`` exactly (``τ = 0``) or through
+    the first-order lag ``τ q̈ = u − q̇`` (as :func:`first_order_lag`); a joint that would still
+    cross a position limit is stopped at the limit (``limit_hit``, a last resort). The state
     (:class:`PandaState`) carries the last commanded velocity and acceleration.
 
     Args:
@@ -456,28 +527,42 @@ def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
         def lim(values):
             return _per_joint(values, dtype, joint_axis, ndim)
 
-        v_max = lim(chain.velocity_limit)
-        sat = jnp.abs(q_dot_cmd) > v_max
-        u, limited = rate_limit(
-            q_dot_cmd,
-            state.v_cmd,
-            state.a_cmd,
-            v_max,
+        v_max, a_max, j_max = (
+            lim(chain.velocity_limit),
             lim(chain.acceleration_limit),
             lim(chain.jerk_limit),
-            dt,
-            mode,
-            joint_axis,
         )
-        a_new = (u - state.v_cmd) / dt
+        lower, upper = lim(chain.lower), lim(chain.upper)
+        # constants of the model (folded while tracing a concrete chain); a joint without a finite
+        # acceleration or jerk limit is not braked (its hard stop remains)
+        finite = jnp.isfinite(a_max) & jnp.isfinite(j_max)
+        a_safe, j_safe = jnp.where(finite, a_max, 1.0), jnp.where(finite, j_max, 1.0)
+        gain = jnp.where(finite, j_safe / a_safe, 1.0 / dt)
+        v, q = state.v_cmd, state.q
+        v_lo, v_hi, g_p = position_velocity_bounds(q, lower, upper, a_safe, j_safe)
+        inf = jnp.asarray(jnp.inf, dtype)
+        g_p = jnp.where(finite, g_p, 0.0)
+        # the safe interval: libfranka's for ±v_max, and the position bounds at the gain g_p
+        safe_max = jnp.minimum(
+            jnp.minimum(gain * (v_max - v), jnp.where(finite, g_p * (v_hi - v), inf)), a_max
+        )
+        safe_min = jnp.maximum(
+            jnp.maximum(gain * (-v_max - v), jnp.where(finite, g_p * (v_lo - v), -inf)), -a_max
+        )
+        u, limited = _limit(
+            q_dot_cmd, v, state.a_cmd, safe_min, safe_max, j_max * dt, dt, mode, joint_axis
+        )
+        sat = jnp.abs(q_dot_cmd) > v_max
+        a_new = (u - v) * (1.0 / dt)
         tau_ = _batch_param(params["tau"], dtype, joint_axis)
         alpha, beta = lag_coefficients(tau_, dt)
-        q_new = state.q + dt * u + beta * (state.q_dot - u)
+        q_new = q + dt * u + beta * (state.q_dot - u)
         q_dot_new = state.q_dot + alpha * (u - state.q_dot)
-        q, q_dot, hit = _limits(chain, q_new, q_dot_new, True, joint_axis)
+        # the last resort: a joint that would still cross a position limit is stopped there
+        hit = (q_new < lower) | (q_new > upper)
         new = PandaState(
-            q=q,
-            q_dot=q_dot,
+            q=jnp.clip(q_new, lower, upper),
+            q_dot=jnp.where(hit, 0.0, q_dot_new),
             v_cmd=jnp.where(hit, 0.0, u),
             a_cmd=jnp.where(hit, 0.0, a_new),
         )

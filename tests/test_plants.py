@@ -1,5 +1,7 @@
 """Tests of dqjax.plants against closed forms and an ODE solver."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -224,16 +226,19 @@ def test_registry_and_errors(chain):
 # --------------------------------------------------------------------------- the "panda" plant
 
 
-def _limit_rate_reference(v_max, a_max, j_max, v_cmd, v_last, a_last, dt):
+def _limit_rate_reference(v_max, a_max, j_max, v_cmd, v_last, a_last, dt, upper=None, lower=None):
     """libfranka's ``limitRate`` for joint velocities (rate_limiting.cpp, per joint), in numpy
     float64, written from its documented behaviour: jerk limit, then the "safe" acceleration
-    interval that brakes before the velocity limit, then integration."""
+    interval that brakes before the velocity limit (``±v_max``, or ``upper``/``lower`` as in
+    libfranka ≥ 0.9), then integration."""
+    upper = v_max if upper is None else upper
+    lower = -v_max if lower is None else lower
     out = np.empty_like(v_cmd)
     for i in range(v_cmd.shape[-1]):
         jerk = ((v_cmd[i] - v_last[i]) / dt - a_last[i]) / dt
         acc = a_last[i] + max(min(jerk, j_max[i]), -j_max[i]) * dt
-        safe_max = min((j_max[i] / a_max[i]) * (v_max[i] - v_last[i]), a_max[i])
-        safe_min = max((j_max[i] / a_max[i]) * (-v_max[i] - v_last[i]), -a_max[i])
+        safe_max = min((j_max[i] / a_max[i]) * (upper[i] - v_last[i]), a_max[i])
+        safe_min = max((j_max[i] / a_max[i]) * (lower[i] - v_last[i]), -a_max[i])
         out[i] = v_last[i] + max(min(acc, safe_max), safe_min) * dt
     return out
 
@@ -319,15 +324,177 @@ def test_rate_limiter_scale_keeps_the_direction_and_respects_the_limits():
     assert parallel >= 0.95 * B * T, parallel  # the direction is kept (nearly) everywhere
 
 
-def test_panda_plant_stops_at_a_position_limit_and_flags_it():
+def test_panda_plant_hard_stop_is_a_last_resort_and_flags_it():
+    """A joint that cannot brake in time any more (at full speed 1e-4 rad before the limit, a
+    state the braking never lets it reach) is stopped at the limit and flagged."""
     chain = panda()
     plant = get_plant("panda", chain)
-    q0 = jnp.asarray(np.array(chain.upper) - 1e-4, jnp.float64)[None]
-    state = plant.init(q0)
-    for _ in range(20):
-        state, info = plant.step({}, state, jnp.full((1, 7), 2.0, jnp.float64), 1 / 970)
-    assert np.all(np.asarray(state.q) <= chain.upper)
-    assert np.asarray(info["limit_hit"]).any()
+    up = jnp.asarray(np.array(chain.upper), jnp.float64)[None]
+    v = jnp.asarray(chain.velocity_limit, jnp.float64)[None]
+    state = P.PandaState(q=up - 1e-4, q_dot=v, v_cmd=v, a_cmd=jnp.zeros_like(v))
+    state, info = jax.jit(plant.step)({}, state, v, 1 / 970)
+    assert np.all(np.asarray(info["limit_hit"]))
+    np.testing.assert_array_equal(np.asarray(state.q), np.asarray(up))
+    assert not np.asarray(state.v_cmd).any() and not np.asarray(state.a_cmd).any()
+
+
+def _drive(plant, q0, cmds, dt):
+    """Step ``plant`` through ``cmds`` (T, B, 7); return q (T+1, B, 7), v_cmd (T+1, ...), hits."""
+
+    @jax.jit
+    def run(q0, cmds):
+        def body(s, u):
+            s, info = plant.step({}, s, u, dt)
+            return s, (s.q, s.v_cmd, info["limit_hit"])
+
+        s0 = plant.init(q0)
+        q, v, hit = jax.lax.scan(body, s0, cmds)[1]
+        return jnp.concatenate([s0.q[None], q]), jnp.concatenate([s0.v_cmd[None], v]), hit
+
+    return [np.asarray(x) for x in run(q0, cmds)]
+
+
+def _ratios(x, dt, chain):
+    """Largest |velocity|, |acceleration|, |jerk| over their limits of samples ``x`` (T, ..., 7):
+    positions (first to third differences) or, with ``x`` a velocity, its first two."""
+    out = []
+    for limit in (chain.velocity_limit, chain.acceleration_limit, chain.jerk_limit):
+        out.append(float(np.max(np.abs(x) / limit)) if x.ndim else 0.0)
+        x = np.diff(x, axis=0) / dt
+    return out
+
+
+@pytest.mark.parametrize("mode", ["scale", "clip"])
+def test_panda_plant_brakes_before_a_position_limit(mode, dtype):
+    """Every joint commanded far beyond full speed toward a limit, from 1.4 rad before it (the
+    first trial towards the upper limits, the second towards the lower ones): each reaches
+    full speed, brakes and stops inside its range (in "clip" mode at the limit, in "scale" mode
+    the whole arm where its first joint reaches its limit), within the velocity, acceleration and
+    jerk limits, and no step is stopped by the hard limit (``limit_hit``)."""
+    chain = panda()
+    dt, T = 1 / 970, 1300
+    plant = get_plant("panda", chain, mode=mode)
+    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
+    v_max = np.asarray(chain.velocity_limit)
+    cmd = np.stack([10 * v_max, -10 * v_max])  # (2, 7)
+    mid = (lo + hi) / 2  # 1.4 rad from the limit, or the middle of a shorter range
+    q0 = np.stack([np.maximum(mid, hi - 1.4), np.minimum(mid, lo + 1.4)])
+    q, v, hit = _drive(
+        plant,
+        jnp.asarray(q0, dtype),
+        jnp.asarray(np.broadcast_to(cmd, (T, 2, 7)), dtype),
+        dt,
+    )
+    assert not hit.any()
+    q64 = q.astype(np.float64)
+    assert np.all(q64 >= lo) and np.all(q64 <= hi)
+    slack = 1 + (1e-6 if dtype == "float64" else 1e-3)
+    # the commanded velocity (float32: accurate to ~1e-7 rad/s): velocity, acceleration, jerk
+    assert max(_ratios(v.astype(np.float64), dt, chain)) <= slack
+    if dtype == "float64":  # the positions themselves (float32 differences are rounding noise)
+        assert max(_ratios(np.diff(q64, axis=0) / dt, dt, chain)) <= slack
+    assert np.max(np.abs(v[:, 0] / v_max)) > 0.999  # full speed was reached
+    gap = np.where(np.arange(2)[:, None] == 0, hi - q64[-1], q64[-1] - lo)  # (2, 7)
+    assert np.all(np.abs(v[-1]) < 1e-3)  # stopped ...
+    if mode == "clip":
+        assert np.all(gap < 1e-3)  # ... every joint at its limit
+    else:
+        assert np.all(np.min(gap, axis=1) < 1e-3)  # ... the arm where its first joint is at one
+        assert np.all(np.max(gap, axis=1) > 0.1)
+
+
+def test_position_bounds_are_followed_within_the_jerk_limit_from_any_approach():
+    """The braking bound from the worst states the limiter can be in: a joint at any distance
+    from its limit, moving toward it at any speed the bound allows there, accelerating at up to
+    a_max toward it (as far as the bound's own safe interval allows) or braking at a_max, with a
+    command held at 10 v_max toward the limit. Per joint ("clip"), float64, from the recorded
+    positions: no limit exceeded, no hard stop, and each joint ends at its limit."""
+    chain = panda()
+    dt, T = 1 / 970, 900
+    plant = get_plant("panda", chain, mode="clip")
+    lo, hi = np.asarray(chain.lower), np.asarray(chain.upper)
+    v_max, a_max = np.asarray(chain.velocity_limit), np.asarray(chain.acceleration_limit)
+    rng = np.random.default_rng(4)
+    B = 64
+    side = np.where(rng.uniform(size=(B, 7)) < 0.5, 1.0, -1.0)  # toward the upper or lower limit
+    dist = rng.uniform(0, 0.8, (B, 7)) ** 2  # distance to the limit (rad), many close ones
+    q0 = np.where(side > 0, hi - dist, lo + dist)
+    v_lo, v_hi, g_p = (np.asarray(x) for x in P.position_velocity_bounds(
+        q0, lo, hi, a_max, np.asarray(chain.jerk_limit)))  # fmt: skip
+    bound = np.minimum(np.where(side > 0, v_hi, -v_lo), v_max)  # the speed allowed at q0
+    speed = rng.uniform(0, 1, (B, 7)) * bound
+    acc = rng.choice([-1.0, 0.0, 1.0], (B, 7)) * a_max  # toward the limit
+    acc = np.minimum(acc, np.minimum(g_p * (bound - speed), 500 * (v_max - speed)))
+    v0, a0 = side * speed, side * acc
+    state0 = P.PandaState(*(jnp.asarray(x) for x in (q0, v0, v0, a0)))
+    cmds = jnp.asarray(np.broadcast_to(10 * side * v_max, (T, B, 7)))
+
+    @jax.jit
+    def run(state0, cmds):
+        def body(s, u):
+            s, info = plant.step({}, s, u, dt)
+            return s, (s.q, info["limit_hit"])
+
+        return jax.lax.scan(body, state0, cmds)[1]
+
+    q, hit = (np.asarray(x) for x in run(state0, cmds))
+    assert not hit.any()
+    q = np.concatenate([q0[None], q])
+    assert np.all(q >= lo) and np.all(q <= hi)
+    # v and a from the start state on (the first steps' acceleration and jerk involve v0, a0)
+    v = np.concatenate([v0[None], np.diff(q, axis=0) / dt])
+    a = np.concatenate([a0[None], np.diff(v, axis=0) / dt])
+    for x, limit in ((v, v_max), (a, a_max), (np.diff(a, axis=0) / dt, chain.jerk_limit)):
+        assert np.max(np.abs(x) / limit) <= 1 + 1e-6
+    assert np.max(np.where(side > 0, hi - q[-1], q[-1] - lo)) < 1e-3  # at the limit
+
+
+def test_panda_plant_gradient_near_a_position_limit_is_finite(dtype):
+    """jax.grad through a few plant steps that start at, and just before, a position limit
+    (d = 0, where the bound's square root would be singular without its offset), commanded
+    toward it and away from it, is finite; the command's gradient is not zero everywhere."""
+    chain = panda()
+    d = np.array([0.0, 1e-6, 1e-3] * 2)[:, None]
+    sign = np.repeat([1.0, -1.0], 3)[:, None]  # toward the upper limit, away from it
+    q0 = jnp.asarray(np.asarray(chain.upper) - d, dtype)  # one row per (distance, direction)
+    cmd = jnp.asarray(np.broadcast_to(1e-3 * sign, (6, 7)), dtype)  # within the rate limits
+    for mode in ("scale", "clip"):
+        plant = get_plant("panda", chain, mode=mode)
+
+        @jax.jit
+        @functools.partial(jax.grad, argnums=(0, 1))
+        def grad(q0, cmd, plant=plant):
+            def body(s, _):
+                return plant.step({}, s, cmd, 1 / 970)[0], None
+
+            s = jax.lax.scan(body, plant.init(q0), None, length=4)[0]
+            return jnp.sum(s.q) + jnp.sum(s.v_cmd)
+
+        gq, gc = (np.asarray(g) for g in grad(q0, cmd))  # rows are independent
+        assert np.all(np.isfinite(gq)) and np.all(np.isfinite(gc)), mode
+        assert np.all(np.any(gc[3:] != 0, axis=1)), (mode, gc)  # away from the limit: it moves
+
+
+def test_rate_limit_with_asymmetric_velocity_bounds_matches_the_reference():
+    """``rate_limit(..., v_min=)`` against the per-joint reference with an upper and a lower
+    bound (libfranka ≥ 0.9's ``limitRate(upper, lower, ...)``), on random states."""
+    v_max, a_max, j_max = _limits()
+    rng = np.random.default_rng(5)
+    dt = 1 / 970
+    for _ in range(50):
+        upper = rng.uniform(0, 1, 7) * v_max
+        lower = -rng.uniform(0, 1, 7) * v_max
+        v_last = rng.uniform(lower, upper)
+        a_last = rng.uniform(-1, 1, 7) * a_max
+        cmd = rng.normal(scale=2, size=7)
+        out, _ = P.rate_limit(
+            jnp.asarray(cmd), jnp.asarray(v_last), jnp.asarray(a_last), jnp.asarray(upper),
+            jnp.asarray(a_max), jnp.asarray(j_max), dt, mode="clip", v_min=jnp.asarray(lower),
+        )  # fmt: skip
+        want = _limit_rate_reference(
+            v_max, a_max, j_max, cmd, v_last, a_last, dt, upper=upper, lower=lower
+        )
+        np.testing.assert_allclose(np.asarray(out), want, rtol=0, atol=1e-12)
 
 
 def test_panda_plant_is_hashable_by_value_and_in_the_registry():
@@ -341,9 +508,9 @@ def test_panda_plant_is_hashable_by_value_and_in_the_registry():
 
 def test_recorded_random_trials_never_exceed_a_limit():
     """Random closed-loop trials on the default ("panda") plant, recorded every step in float64:
-    positions and velocities stay within the limits in every trial; acceleration and jerk (second
-    and third differences of q) in every trial that was not stopped at a position limit (a stop
-    is flagged: ``joint_limit_hits``)."""
+    EVERY trial, including those whose path heads for a position limit (braked there), stays
+    within the joint position, velocity, acceleration and jerk limits (first to third differences
+    of the recorded q), and no step needs the hard stop (``joint_limit_hits == 0``)."""
     from dqjax import rollout, trials
 
     chain = panda()
@@ -351,15 +518,18 @@ def test_recorded_random_trials_never_exceed_a_limit():
     dt = 1.0 / 970.0
     out = rollout(chain, "proportional", {"k_r": 10.0, "k_t": 10.0}, tr.q0, tr.goal, steps=600,
                   record_every=1)  # fmt: skip
-    q = np.asarray(out.q)
+    q = np.asarray(out.q)  # (B, T, 7)
     assert np.all(q >= chain.lower) and np.all(q <= chain.upper)
     v = np.diff(q, axis=1) / dt
     a = np.diff(v, axis=1) / dt
     j = np.diff(a, axis=1) / dt
     tol = 1 + 1e-6
     assert np.all(np.abs(v) <= chain.velocity_limit * tol + 1e-9)
-    free = np.asarray(out.metrics["joint_limit_hits"]) == 0
-    assert free.sum() >= 3
-    assert np.all(np.abs(a[free]) <= chain.acceleration_limit * tol + 1e-6)
-    assert np.all(np.abs(j[free]) <= chain.jerk_limit * tol + 1e-3)
+    assert np.all(np.abs(a) <= chain.acceleration_limit * tol + 1e-6)
+    assert np.all(np.abs(j) <= chain.jerk_limit * tol + 1e-3)
+    assert np.all(np.asarray(out.metrics["joint_limit_hits"]) == 0)
+    # the trials do head for limits: several end braked against one (these trials were stopped
+    # by the hard limit before the braking existed)
+    margin = np.minimum(q - chain.lower, chain.upper - q).min(axis=(1, 2))
+    assert np.sum(margin < 1e-2) >= 2, margin
     assert np.all(np.asarray(out.metrics["rate_limited"]) > 0)  # k = 10 is far beyond the limits
