@@ -57,7 +57,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Float
 
 from dqjax import defaults as _defaults
-from dqjax._numerics import as_float, check_last_dim
+from dqjax._numerics import as_float, check_last_dim, materialize
 from dqjax.errors import InputError, InputTypeError
 from dqjax.kinematics.limits import clip_to_limits, clip_velocity
 
@@ -404,26 +404,35 @@ def _limit(q_dot_cmd, v_last, a_last, safe_min, safe_max, j_dt, dt, mode: str, a
         return v_out, v_out != q_dot_cmd
     if mode != "scale":
         raise InputError(f"rate-limit mode must be one of {RATE_LIMIT_MODES}, got {mode!r}")
-    lo_v, hi_v = jnp.maximum(jerk_lo, safe_lo), jnp.minimum(jerk_hi, safe_hi)
+    # computed once (XLA:CPU would otherwise recompute them in the factor and in the output)
+    lo_v, hi_v = materialize((jnp.maximum(jerk_lo, safe_lo), jnp.minimum(jerk_hi, safe_hi)))
     pos, neg = q_dot_cmd > 0, q_dot_cmd < 0
-    moving = pos | neg
-    r = 1.0 / jnp.where(moving, q_dot_cmd, 1.0)  # one division per joint, two products
+    r = 1.0 / jnp.where(pos | neg, q_dot_cmd, 1.0)  # one division per joint, two products
     lo_s, hi_s = lo_v * r, hi_v * r
     big = jnp.asarray(jnp.inf, q_dot_cmd.dtype)
     s_up = jnp.where(pos, hi_s, jnp.where(neg, lo_s, big))
     zero_ok = (lo_v <= 0) & (hi_v >= 0)
     s_dn = jnp.where(pos, lo_s, jnp.where(neg, hi_s, jnp.where(zero_ok, -big, big)))
-    s_hi = jnp.min(s_up, axis=axis, keepdims=True)
-    s_lo = jnp.maximum(jnp.max(s_dn, axis=axis, keepdims=True), 0.0)
-    feasible = (s_lo <= s_hi) & jnp.all(lo_v <= hi_v, axis=axis, keepdims=True)
+    # reductions over the joints as element-wise chains: one fusion for the factor
+    s_hi = _over_joints(jnp.minimum, s_up, axis)
+    s_lo = jnp.maximum(_over_joints(jnp.maximum, s_dn, axis), 0.0)
+    feasible = (s_lo <= s_hi) & _over_joints(jnp.logical_and, lo_v <= hi_v, axis)
     # the feasible factor closest to 1 (s > 1 where the arm cannot decelerate as fast as the
     # command does); infeasible: the value between the two bounds closest to 1
-    s = jnp.where(feasible, jnp.clip(1.0, s_lo, s_hi), jnp.clip(1.0, s_hi, s_lo))
-    v_scaled = s * q_dot_cmd
-    # Infeasible: the joints that cannot follow ``s q̇_cmd`` within one step are limited on their
-    # own (the others follow it), so the direction is kept as closely as the jerk allows.
-    v_out = jnp.where(feasible, v_scaled, jnp.clip(v_scaled, lo_v, hi_v))
+    s = materialize(jnp.where(feasible, jnp.clip(1.0, s_lo, s_hi), jnp.clip(1.0, s_hi, s_lo)))
+    # Feasible: s q̇_cmd is within [lo_v, hi_v] (the clip only removes rounding). Infeasible: the
+    # joints that cannot follow ``s q̇_cmd`` within one step are limited on their own (the others
+    # follow it), so the direction is kept as closely as the jerk allows.
+    v_out = jnp.clip(s * q_dot_cmd, lo_v, hi_v)
     return v_out, v_out != q_dot_cmd
+
+
+def _over_joints(op, x, axis: int):
+    """``op`` reduced over the (few) joints along ``axis``, keeping it, as a chain of element-wise
+    ``op``s over slices (XLA:CPU fuses the chain with its producers; a ``reduce`` is a fusion of
+    its own that reads them back from memory)."""
+    n = x.shape[axis]
+    return functools.reduce(op, [jax.lax.slice_in_dim(x, i, i + 1, axis=axis) for i in range(n)])
 
 
 def rate_limit(
@@ -549,13 +558,14 @@ def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
         safe_min = jnp.maximum(
             jnp.maximum(gain * (-v_max - v), jnp.where(finite, g_p * (v_lo - v), -inf)), -a_max
         )
-        u, limited = _limit(
-            q_dot_cmd, v, state.a_cmd, safe_min, safe_max, j_max * dt, dt, mode, joint_axis
+        u, limited = materialize(  # once, not again in each of the outputs
+            _limit(q_dot_cmd, v, state.a_cmd, safe_min, safe_max, j_max * dt, dt, mode, joint_axis)
         )
         sat = jnp.abs(q_dot_cmd) > v_max
         a_new = (u - v) * (1.0 / dt)
         tau_ = _batch_param(params["tau"], dtype, joint_axis)
-        alpha, beta = lag_coefficients(tau_, dt)
+        # once per step (XLA:CPU would otherwise evaluate expm1 once per joint and trial)
+        alpha, beta = materialize(lag_coefficients(tau_, dt))
         q_new = q + dt * u + beta * (state.q_dot - u)
         q_dot_new = state.q_dot + alpha * (u - state.q_dot)
         # the last resort: a joint that would still cross a position limit is stopped there
