@@ -10,10 +10,13 @@ Three results on random screw goals (``dqjax.trials.screw_goals``; 2,000 trials,
    (libfranka's joint rate limits and the joint position limits): success (converged), median time
    to converge (over all trials, a trial that never converges counted at the horizon: the median
    is then a lower bound of the censored median), median deviation from the law's own reference,
-   the share of trials stopped at a position limit, the share of steps the rate limiter changed.
+   the share of trials stopped at a position limit (by the last-resort hard stop: the plant
+   brakes before the limit), the share of steps the rate limiter changed.
 3. **The check.** A subset recorded at every step in float64 on the ``"panda"`` plant at the
    largest gain: joint position, velocity, acceleration and jerk (differences of q) against the
-   limits, in every trial (acceleration and jerk: in the trials that no position limit stopped).
+   limits, in every trial (the plant brakes before a position limit, so this includes the trials
+   that head for one; the columns ``*_free`` / ``*_stopped`` split them by the last-resort hard
+   stop, which should never act).
 
 Written to ``--out``: ``solve.csv``, ``limits.csv``, ``check.csv``, ``summary.json``.
 """
@@ -178,10 +181,19 @@ def check_table(chain, q0, goal, steps, k, controllers, modes) -> pd.DataFrame:
                     "stopped_at_position_limit": int(stopped.sum()),
                     "position_exceeded": int(np.any(out_of_range, axis=(1, 2)).sum()),
                     "velocity_exceeded": over(v, chain.velocity_limit, slice(None)),
+                    "acceleration_exceeded": over(a, chain.acceleration_limit, slice(None)),
+                    "jerk_exceeded": over(j, chain.jerk_limit, slice(None)),
+                    "near_position_limit": int(
+                        np.any(
+                            np.minimum(q - chain.lower, chain.upper - q) < 1e-2, axis=(1, 2)
+                        ).sum()
+                    ),
                     "acceleration_exceeded_free": over(a, chain.acceleration_limit, free),
                     "jerk_exceeded_free": over(j, chain.jerk_limit, free),
                     "acceleration_exceeded_stopped": over(a, chain.acceleration_limit, stopped),
                     "max_velocity_ratio": float(np.max(np.abs(v) / chain.velocity_limit)),
+                    "max_accel_ratio": float(np.max(np.abs(a) / chain.acceleration_limit)),
+                    "max_jerk_ratio": float(np.max(np.abs(j) / chain.jerk_limit)),
                     "max_accel_ratio_free": float(
                         np.max(np.abs(a[free]) / chain.acceleration_limit) if free.any() else 0
                     ),
@@ -283,6 +295,10 @@ def main(argv=None) -> dict:
             "no_position_or_velocity_limit_exceeded": bool(
                 (check.position_exceeded == 0).all() and (check.velocity_exceeded == 0).all()
             ),
+            "no_acceleration_or_jerk_limit_exceeded": bool(
+                (check.acceleration_exceeded == 0).all() and (check.jerk_exceeded == 0).all()
+            ),
+            "no_stop_at_a_position_limit": bool((check.stopped_at_position_limit == 0).all()),
             "no_acceleration_or_jerk_limit_exceeded_without_a_stop": bool(
                 (check.acceleration_exceeded_free == 0).all()
                 and (check.jerk_exceeded_free == 0).all()

@@ -50,3 +50,4 @@ def test_panda_limits(tmp_path):
     assert claims["no_divergence"]
     assert claims["no_position_or_velocity_limit_exceeded"]
     assert claims["no_acceleration_or_jerk_limit_exceeded_without_a_stop"]
+    assert claims["no_acceleration_or_jerk_limit_exceeded"]
