@@ -25,19 +25,31 @@ the direction of the joint motion) and joint-limit clamping (``q`` clipped into
 ``info`` holds per-step flags ``(..., n)`` that are computed whether or not the option is on:
 
 - ``velocity_saturated``: ``|q̇_cmd| > velocity_limit`` (clipped or scaled when saturation is on);
-- ``limit_hit``: the step would take the joint outside its limits (clamped when clamping is on);
-- ``rate_limited`` (``panda`` only): the rate limiter changed the joint's command.
+- ``limit_hit``: the step would take the joint outside its limits (clamped when clamping is on;
+  on ``panda`` the last-resort hard stop);
+- ``rate_limited`` (``panda`` only): the rate limiter (position braking included) changed the
+  joint's command.
 
 - ``panda`` (the default of ``dqjax.evaluate``, ``dqjax sweep`` and ``make demo``): a motion a Panda
   could make. The command first passes a joint-velocity rate limiter like libfranka's
   ``franka::limitRate`` (:func:`rate_limit`: velocity, acceleration and jerk limits of
   ``chain.velocity_limit``, ``acceleration_limit``, ``jerk_limit``, given the last commanded
-  velocity and acceleration, finite differences over ``dt``); the joints then follow the limited
-  command exactly (``tau = 0``, default) or through the first-order lag ``τ``; a joint whose step
-  would cross a position limit is stopped there (its position clipped, its velocity and
-  acceleration set to 0) and the step flagged ``limit_hit``. Mode ``"scale"`` (default) scales the
-  whole command by one factor so that every joint is within its limits (the joint-space direction,
-  hence the commanded path, is kept); ``"clip"`` limits each joint on its own, as ``limitRate``.
+  velocity and acceleration, finite differences over ``dt``), whose velocity bounds also brake
+  each joint before its position limits: ``|q̇|`` toward a limit at distance ``d`` is bounded by
+  ``v(d) = sqrt(2 a_b d + c²) − c`` with ``a_b = BRAKE_FRACTION·a_max`` (½) and ``c = 4 a_b/g_p``,
+  approached at the gain ``g_p = j_max/(a_max + a_b)`` (:func:`position_velocity_bounds` says
+  why: so that the jerk limit holds from any state, and the joint stops at the limit without
+  crossing it). libfranka's ``limitRate`` for the Panda has no position part (libfranka ≥ 0.9
+  feeds position-dependent bounds of the same ``sqrt`` form to it for the FR3); this is an
+  extra layer. The joints then follow the limited command exactly (``tau = 0``, default) or
+  through the first-order lag ``τ``. A joint whose step would still cross a position limit (a
+  last resort that random trials do not reach) is stopped there (its position clipped, its
+  velocity and acceleration set to 0) and the step flagged ``limit_hit``. Mode ``"scale"``
+  (default) scales the whole command by one factor so that every joint is within its limits,
+  the position bounds included (the joint-space direction, hence the commanded path, is kept: a
+  path that leads through a position limit stops on the path where the first joint reaches it);
+  ``"clip"`` limits each joint on its own, as ``limitRate`` (a joint at its limit stops there,
+  the others go on).
 
 Parameters (``params``, a dict pytree so ``jax.grad`` reaches them): ``{}`` for ``ideal``,
 ``{"tau": τ}`` for ``first_order_lag`` and ``panda``.
