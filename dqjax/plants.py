@@ -425,10 +425,9 @@ def _limit(q_dot_cmd, v_last, a_last, safe_min, safe_max, j_dt, dt, mode: str, a
     s_up = jnp.where(pos, hi_s, jnp.where(neg, lo_s, big))
     zero_ok = (lo_v <= 0) & (hi_v >= 0)
     s_dn = jnp.where(pos, lo_s, jnp.where(neg, hi_s, jnp.where(zero_ok, -big, big)))
-    # reductions over the joints as element-wise chains: one fusion for the factor
-    s_hi = _over_joints(jnp.minimum, s_up, axis)
-    s_lo = jnp.maximum(_over_joints(jnp.maximum, s_dn, axis), 0.0)
-    feasible = (s_lo <= s_hi) & _over_joints(jnp.logical_and, lo_v <= hi_v, axis)
+    s_hi = jnp.min(s_up, axis=axis, keepdims=True)
+    s_lo = jnp.maximum(jnp.max(s_dn, axis=axis, keepdims=True), 0.0)
+    feasible = (s_lo <= s_hi) & jnp.all(lo_v <= hi_v, axis=axis, keepdims=True)
     # the feasible factor closest to 1 (s > 1 where the arm cannot decelerate as fast as the
     # command does); infeasible: the value between the two bounds closest to 1
     s = materialize(jnp.where(feasible, jnp.clip(1.0, s_lo, s_hi), jnp.clip(1.0, s_hi, s_lo)))
@@ -437,14 +436,6 @@ def _limit(q_dot_cmd, v_last, a_last, safe_min, safe_max, j_dt, dt, mode: str, a
     # follow it), so the direction is kept as closely as the jerk allows.
     v_out = jnp.clip(s * q_dot_cmd, lo_v, hi_v)
     return v_out, v_out != q_dot_cmd
-
-
-def _over_joints(op, x, axis: int):
-    """``op`` reduced over the (few) joints along ``axis``, keeping it, as a chain of element-wise
-    ``op``s over slices (XLA:CPU fuses the chain with its producers; a ``reduce`` is a fusion of
-    its own that reads them back from memory)."""
-    n = x.shape[axis]
-    return functools.reduce(op, [jax.lax.slice_in_dim(x, i, i + 1, axis=axis) for i in range(n)])
 
 
 def rate_limit(
