@@ -372,25 +372,36 @@ def _concrete(x) -> np.ndarray | None:
         return None
 
 
+@jax.jit
+def _unit_violations(goal, atol):
+    """How many finite goals are not unit dual quaternions, and the first of them: ``(count,
+    flat index, |r|², ⟨r, s⟩)`` (scalars: only they leave the device)."""
+    g = goal.reshape(-1, 8)
+    r, s = g[:, :4], g[:, 4:]
+    r2, rs = jnp.sum(r * r, axis=-1), jnp.sum(r * s, axis=-1)
+    finite = jnp.all(jnp.isfinite(g), axis=-1)
+    bad = finite & ~((jnp.abs(r2 - 1.0) <= atol) & (jnp.abs(rs) <= atol))
+    first = jnp.argmax(bad)
+    return jnp.sum(bad), first, r2[first], rs[first]
+
+
 def _check_unit_goals(goal) -> None:
     """A finite goal must be a unit dual quaternion (to ``dq.is_unit``'s dtype-aware tolerance):
     anything else is not a pose, and the loop would silently report errors of metres. Non-finite
     goals are let through (the trial is flagged ``diverged``); traced goals cannot be inspected.
-    Checked in numpy (host-side: no program to compile per batch shape)."""
-    g = _concrete(goal)
-    if g is None:
+    Checked where the goals are, by a small reduction: copying a million goals to the host and
+    checking them in numpy took ~0.1 s per call, as long as 200 steps of the loop on an H100."""
+    if isinstance(goal, jax.core.Tracer):
         return
-    atol = dq.unit_tolerance(g.dtype)
-    r, s = g[..., :4], g[..., 4:]
-    r2, rs = np.sum(r * r, axis=-1), np.sum(r * s, axis=-1)
-    finite = np.all(np.isfinite(g), axis=-1)
-    bad = finite & ~((np.abs(r2 - 1.0) <= atol) & (np.abs(rs) <= atol))
-    if bad.any():
-        first = tuple(int(i) for i in np.argwhere(bad)[0])
+    atol = dq.unit_tolerance(goal.dtype)
+    count, first, r2, rs = (np.asarray(x) for x in _unit_violations(goal, atol))
+    if count:
+        index = tuple(int(i) for i in np.unravel_index(int(first), goal.shape[:-1]))
         raise InputError(
-            f"goal must hold unit dual quaternions (|r|^2 = 1, <r, s> = 0): {int(bad.sum())} of "
-            f"{bad.size} are not; the first, at index {first}, has |r|^2 = {float(r2[first]):.6g}, "
-            f"<r, s> = {float(rs[first]):.3g} (pass normalize_goal=True to normalise them)"
+            f"goal must hold unit dual quaternions (|r|^2 = 1, <r, s> = 0): {int(count)} of "
+            f"{int(np.prod(goal.shape[:-1]))} are not; the first, at index {index}, has "
+            f"|r|^2 = {float(r2):.6g}, <r, s> = {float(rs):.3g} (pass normalize_goal=True to "
+            "normalise them)"
         )
 
 
