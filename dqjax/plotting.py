@@ -45,7 +45,7 @@ CONTROLLER_COLORS = {
     "decoupled": "tab:red",
     # the baselines (dqjax.controllers.BASELINES)
     "dqr_pose": "tab:gray",
-    "dqr_pose_filtered": "tab:brown",
+    "dqr_pose_filtered": "tab:pink",
     "sclerp_track": "tab:cyan",
 }
 _LINESTYLES = ["-", "--", ":", "-."]

@@ -3,8 +3,9 @@
 Three results on random screw goals (``dqjax.trials.screw_goals``; 2,000 trials, ``--quick``: 6):
 
 1. **The solve.** The coupled proportional law's RMS deviation from its screw and the decoupled
-   law's from its straight line, on the ideal plant, with the paper's solve (``J_s``, constant
-   z = 1e-3) and with the default solve (flange frame, variable damping: zero unless
+   law's from its straight line (over the motion, until the trial first enters the tolerance:
+   horizon-free; and the largest deviation), on the ideal plant, with the paper's solve (``J_s``,
+   constant z = 1e-3) and with the default solve (flange frame, variable damping: zero unless
    σ_min(J) < ε; ``dqjax.kinematics.solve.Solve``). Target: median ≤ 0.05 mm each, no divergence.
 2. **The limits.** Every controller-gain pair on the ideal and on the ``"panda"`` plant
    (libfranka's joint rate limits and the joint position limits): success (converged), median time
@@ -37,12 +38,21 @@ import pandas as pd  # noqa: E402
 from experiments import _common  # noqa: E402
 
 NAME = "panda_limits"
-# the law's own reference: the screw for the coupled laws, the straight line for the decoupled one
+# the law's own reference: the screw for the coupled laws, the straight line for the decoupled one;
+# the RMS over the motion only (until the trial first enters the tolerance: horizon-free, math.md
+# §7)
 REFERENCE = {
-    "proportional": "rms_dev_screw",
-    "bounded_ratio": "rms_dev_screw",
-    "decoupled": "rms_dev_line",
+    "proportional": "rms_dev_screw_motion",
+    "bounded_ratio": "rms_dev_screw_motion",
+    "decoupled": "rms_dev_line_motion",
 }
+
+
+def _max_dev(ctrl: str) -> str:
+    """The largest deviation from the law's own reference (the other horizon-free measure)."""
+    return "max_dev_line" if REFERENCE[ctrl].startswith("rms_dev_line") else "max_dev_screw"
+
+
 BOUNDS = {"theta_mu": 0.5, "d_mu": 0.1}  # the paper's bounds (rad/s, m/s)
 
 
@@ -94,9 +104,10 @@ def solve_table(chain, q0, goal, steps, quick=False) -> pd.DataFrame:
                 {
                     "solve": label,
                     "controller": ctrl,
-                    "reference": REFERENCE[ctrl].replace("rms_dev_", ""),
+                    "reference": REFERENCE[ctrl].split("_")[2],
                     "median_rms_dev_mm": float(np.median(dev)),
                     "p90_rms_dev_mm": float(np.percentile(dev, 90)),
+                    "median_max_dev_mm": float(np.median(m[_max_dev(ctrl)][0]) * 1e3),
                     "diverged": int(m["diverged"][0].sum()),
                     "converged": float(m["converged"][0].mean()),
                 }
@@ -124,6 +135,7 @@ def limits_table(chain, q0, goal, steps, ks, controllers) -> pd.DataFrame:
                         "median_rms_dev_converged_mm": float(
                             np.median(m[REFERENCE[ctrl]][g][conv]) * 1e3 if conv.any() else np.nan
                         ),
+                        "median_max_dev_mm": float(np.median(m[_max_dev(ctrl)][g]) * 1e3),
                         "stopped_at_position_limit": float((m["joint_limit_hits"][g] > 0).mean())
                         if plant == "panda"
                         else np.nan,
@@ -226,7 +238,7 @@ def _figure(limits: pd.DataFrame, path: Path) -> None:
         axes[0].bar(x + (i - 0.5) * 0.4, d.converged, 0.4, label=plant)
         axes[1].bar(x + (i - 0.5) * 0.4, d.median_rms_dev_mm, 0.4, label=plant)
     axes[0].set_ylabel("converged (share of trials)")
-    axes[1].set_ylabel("median RMS deviation from the law's reference [mm]")
+    axes[1].set_ylabel("median RMS deviation over the motion\nfrom the law's reference [mm]")
     axes[1].set_yscale("log")
     for ax in axes:
         ax.set_xticks(x, labels, fontsize=7)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dqjax import cli, config, defaults, demo, dq, trials
-from dqjax.controllers import CONTROLLERS
+from dqjax.controllers import CONTROLLERS, PAPER_CONTROLLERS
 from dqjax.kinematics import forward_kinematics, panda
 from dqjax.loop import rollout
 
@@ -49,7 +49,7 @@ def test_demo_settings_let_every_controller_finish():
     chain = panda()
     n = 24
     q0, goal = _screw_goals_from_ready(chain, n, seed=0)
-    names = tuple(CONTROLLERS)
+    names = PAPER_CONTROLLERS  # the demo's laws (`--controllers all`)
     k = np.float32(demo.GAIN)
     gains = {"k_r": k, "k_t": k, "k": k}
     gains |= {"theta_mu": np.float32(demo.BOUNDS[0]), "d_mu": np.float32(demo.BOUNDS[1])}
@@ -93,7 +93,7 @@ def test_bench_sweep_demo_job_is_the_demos_sweep(monkeypatch):
     bench_argv = ["sweep", *bench.job_arguments("demo"), "--device", "cpu", "--out", "x"]
     assert _resolved(bench_argv) == _resolved(demo_argv)
     cfg = cli._sweep_config(cli.build_parser().parse_args(demo_argv))
-    assert cfg.controllers == tuple(CONTROLLERS) and cfg.plant == "panda"
+    assert cfg.controllers == PAPER_CONTROLLERS and cfg.plant == "panda"
     assert (cfg.trials, cfg.duration) == (demo.TRIALS, demo.DURATION)
     assert cfg.gains["k_all"] == (demo.GAIN,)
     assert (cfg.gains["theta_mu"], cfg.gains["d_mu"]) == ((demo.BOUNDS[0],), (demo.BOUNDS[1],))
