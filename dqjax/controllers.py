@@ -89,6 +89,7 @@ __all__ = [
     "Controller",
     "CONTROLLERS",
     "get_controller",
+    "own_reference",
     "validate_gains",
     "gain_union",
     "gain_table",
@@ -803,6 +804,13 @@ PAPER_CONTROLLERS: tuple[str, ...] = tuple(n for n, c in CONTROLLERS.items() if 
 BASELINES: tuple[str, ...] = tuple(n for n in CONTROLLERS if n not in PAPER_CONTROLLERS)
 """The baselines (``--controllers baselines``): DQ Robotics' two pseudo-inverse controllers and
 the ScLERP tracker."""
+
+
+def own_reference(name: str | Controller) -> str:
+    """The reference path a law is judged against: ``"line"`` (the straight flange path) for a law
+    solved with the geometric Jacobian (the decoupled law), ``"screw"`` (the ScLERP path) for the
+    others (math.md §7)."""
+    return "line" if get_controller(name).jacobian == "geometric" else "screw"
 
 
 def get_controller(name: str | Controller) -> Controller:

@@ -46,15 +46,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _own_reference(controller: str) -> str:
-    from dqjax.controllers import get_controller  # noqa: PLC0415
-
-    try:
-        return "line" if get_controller(controller).jacobian == "geometric" else "screw"
-    except ValueError:
-        return "screw"
-
-
 def pick_row(table, which: str, controller: str | None = None, setting_index: int | None = None):
     """The table row that ``which`` (``worst``, ``best``, ``trial=N``) names, after the filters.
 
@@ -73,7 +64,15 @@ def pick_row(table, which: str, controller: str | None = None, setting_index: in
             f"no rows for controller={controller!r}, setting_index={setting_index!r}; the table "
             f"has controllers {sorted(set(table['controller']))}"
         )
-    own = np.array([f"max_dev_{_own_reference(c)}" for c in rows["controller"]])
+    from dqjax.controllers import own_reference  # noqa: PLC0415
+
+    def own_of(name: str) -> str:
+        try:
+            return own_reference(name)
+        except ValueError:  # a controller this version does not register: the screw
+            return "screw"
+
+    own = np.array([f"max_dev_{own_of(c)}" for c in rows["controller"]])
     dev = np.where(own == "max_dev_line", rows["max_dev_line"], rows["max_dev_screw"])
     if which == "worst":
         dev = np.where(np.isfinite(dev), dev, np.inf)

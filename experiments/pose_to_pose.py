@@ -78,7 +78,9 @@ def random_trials(chain, n: int, seed: int, dtype):
 
 
 def _own(controller: str) -> str:
-    return "line" if controller == "decoupled" else "screw"
+    from dqjax.controllers import own_reference
+
+    return own_reference(controller)
 
 
 def _mixed_rollouts(chain, controllers, gains, q0, goal, steps, plants, solve):
