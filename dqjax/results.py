@@ -370,13 +370,24 @@ def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.D
 
 
 def _sigma_min(model, q: np.ndarray, block: int) -> np.ndarray:
-    """``σ_min(J_g(q))`` of joint rows ``q (N, n)``: the Jacobians in blocks of ``block`` rows
-    (one compiled shape), their singular values in numpy."""
+    """``σ_min(J_g(q))`` of joint rows ``q (N, n)``, in blocks of ``block`` rows (one compiled
+    shape). The singular values are computed on an accelerator where there is one: numpy's SVD
+    takes ≈ 3 µs a row on the host (half a minute for a million-goal sweep of 9 settings),
+    while on a CPU it beats XLA's (≈ 30 % faster, and no compilation)."""
     from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
 
     q = np.asarray(q, jnp.result_type(float))
+    if jax.default_backend() != "cpu":
+        return in_blocks(functools.partial(_sigma_min_program, model), block, q)
     J = in_blocks(lambda x: geometric_jacobian(model, x), block, q)
     return np.linalg.svd(np.asarray(J, float), compute_uv=False)[..., -1]
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _sigma_min_program(model, q):
+    from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
+
+    return jnp.linalg.svd(geometric_jacobian(model, q), compute_uv=False)[..., -1]
 
 
 def _as_trials(model, trials, seed):
@@ -1023,10 +1034,16 @@ def format_summary(summary: pd.DataFrame) -> str:
 
 
 def write_parquet(table: pd.DataFrame, path: str | Path) -> Path:
-    """Write a result table to a Parquet file (pyarrow); returns the path."""
+    """Write a result table to a Parquet file (pyarrow); returns the path.
+
+    Only the non-float columns (names, flags, counters: few distinct values) are dictionary
+    encoded: pyarrow's default tries a dictionary for every column and falls back for the
+    metrics, whose values are all distinct, which made writing ≈ 3× slower for no smaller file
+    (measured on a 140,000-row sweep table)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    table.to_parquet(path, index=False, engine="pyarrow")
+    dictionary = [c for c in table.columns if not pd.api.types.is_float_dtype(table[c].dtype)]
+    table.to_parquet(path, index=False, engine="pyarrow", use_dictionary=dictionary)
     return path
 
 

@@ -48,7 +48,7 @@ import pandas as pd
 from dqjax import config as _config
 from dqjax.config import ConfigError, SweepConfig
 from dqjax.folder_lock import FolderLock
-from dqjax.results import format_summary, summarize
+from dqjax.results import format_summary, summarize, write_parquet
 
 __all__ = [
     "SweepResult",
@@ -136,7 +136,7 @@ def _write_atomic_bytes(path: Path, data: bytes) -> None:
 
 def _write_parquet_atomic(table: pd.DataFrame, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    table.to_parquet(tmp, index=False)
+    write_parquet(table, tmp)
     os.replace(tmp, path)
 
 

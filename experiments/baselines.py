@@ -123,7 +123,7 @@ def main(argv=None) -> dict:
     assert res is not None
     t_run = time.perf_counter() - t0
     table, summary = res.table, res.summary
-    table.to_parquet(args.out / "results.parquet")
+    results.write_parquet(table, args.out / "results.parquet")
     summary.to_csv(args.out / "summary.csv", index=False)
     text = results.format_summary(summary)
     (args.out / "summary_table.txt").write_text(text + "\n")

@@ -286,6 +286,24 @@ def test_summary_time_is_kaplan_meier_over_all_trials():
         assert row["t_converge_km_median"] == results.km_median(times, ok)[0]
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_device_sigma_min_equals_numpy_svd(chain, dtype):
+    """The accelerator's σ_min of the failure causes (run here on the CPU) against numpy's SVD,
+    at random and at singular configurations (stretched elbow, σ_min ≈ 5e-4; aligned wrist)."""
+    from dqjax.kinematics import geometric_jacobian
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(chain.lower, chain.upper, (64, chain.n_joints))
+    q[0] = [0.1, 0.3, -0.2, -0.4620884638868407, 0.4, 1.5, 0.3]
+    q[1] = [0.1, 0.3, -0.2, -1.5, -np.pi / 2, -0.24971, 0.3]
+    got = np.asarray(results._sigma_min_program(chain, jnp.asarray(q, dtype)))
+    J = np.asarray(geometric_jacobian(chain, np.asarray(q, "float64")))
+    want = np.linalg.svd(J, compute_uv=False)[..., -1]
+    assert got.dtype == dtype
+    assert want[0] < 1e-3 and want[1] < 1e-3
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 if dtype == "float32" else 1e-12)
+
+
 def test_each_failure_cause_is_produced_by_a_constructed_trial(chain):
     """A goal past a joint limit, a goal beyond reach (the arm stretches to its elbow
     singularity), a trial the sampler flagged unreachable, a NaN start, a normal goal and one
