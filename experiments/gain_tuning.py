@@ -59,7 +59,7 @@ def main(argv=None) -> dict:
 
     from dqjax import tuning
     from dqjax.kinematics import panda
-    from dqjax.trials import screw_goals
+    from dqjax.trials import configuration_goals, screw_goals
 
     chain = panda()
     quick = args.quick
@@ -74,6 +74,8 @@ def main(argv=None) -> dict:
     iterations = 3 if quick else 60
 
     def sampler(chain, key, n):
+        if quick:  # random-configuration goals: no reachability search to compile (CI)
+            return configuration_goals(chain, key, n)
         return screw_goals(
             chain,
             key,

@@ -31,6 +31,11 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.delenv("DQJAX_RESULTS", raising=False)
     nb = nbformat.read(path, as_version=4)
+    # The kernel reads and writes the suite's compilation cache (conftest's DQJAX_CACHE_DIR, in
+    # its environment), as dqjax's command line and experiments do: programs that a test or
+    # another notebook compiled are not compiled again. Only this in-memory copy gets the cell.
+    setup = "from dqjax.parallel import enable_compilation_cache\nenable_compilation_cache()"
+    nb.cells.insert(0, nbformat.v4.new_code_cell(setup))
     client = NotebookClient(
         nb,
         kernel_name="python3",
