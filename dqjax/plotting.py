@@ -50,6 +50,18 @@ CONTROLLER_COLORS = {
 }
 _LINESTYLES = ["-", "--", ":", "-."]
 DPI = 110
+CURVE_POINTS = 2000
+"""Most vertices of one step curve (ECDF, Kaplan–Meier) in a figure: a curve of more points is
+drawn through that many of them, evenly spaced in rank, so its largest vertical error is
+``1/CURVE_POINTS`` of the trials (under a pixel); a million-trial curve drew for seconds."""
+
+
+def _thin(n: int, points: int = CURVE_POINTS) -> np.ndarray:
+    """Indices ``0 … n−1`` of at most ``points`` vertices of a step curve, evenly spaced, with the
+    first and the last."""
+    if n <= points:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, points).round().astype(np.int64))
 
 
 def controller_color(name: str, index: int = 0) -> str:
@@ -74,6 +86,8 @@ def ecdf(ax, values, label: str | None = None, **kwargs):
     if len(x) == 0 or n_all == 0:
         return None
     y = np.arange(1, len(x) + 1) / n_all
+    keep = _thin(len(x))
+    x, y = x[keep], y[keep]
     return ax.step(np.r_[x[0], x], np.r_[0.0, y], where="post", label=label, **kwargs)[0]
 
 
@@ -153,6 +167,8 @@ def survival_figure(table: pd.DataFrame, path: str | Path) -> Path:
         )
         times = np.where(ok, sub["t_converge"].to_numpy(float), t_end)
         t, s, (lo, hi) = kaplan_meier(times, ok)
+        keep = _thin(len(t))
+        t, s, lo, hi = t[keep], s[keep], lo[keep], hi[keep]
         t = np.concatenate([[0.0], t])
         s, lo, hi = (np.concatenate([[1.0], v]) for v in (s, lo, hi))
         color = controller_color(ctrl, ctrl_index[ctrl])
