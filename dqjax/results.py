@@ -261,7 +261,7 @@ def _descriptors(model, trials, dtype, block: int | None = None) -> dict[str, np
     n = q0.shape[0]
     geometry = in_blocks(functools.partial(_trial_geometry, model), block or n, q0, goal_final)
     cols: dict[str, np.ndarray] = {
-        "kind": np.full(n, str(getattr(trials, "kind", ""))),
+        "kind": _constant(n, str(getattr(trials, "kind", ""))),
         "valid": np.asarray(getattr(trials, "valid", np.ones(n, bool)), bool),
         "reason": np.asarray(getattr(trials, "reason", np.zeros(n, np.int32)), np.int32),
     }
@@ -322,6 +322,20 @@ def _screw_descriptors(pose0, goal_final, sp) -> dict:
     return {"axis_distance": axis_distance, "pitch": pitch, "screw_bulge": bulge}
 
 
+def _strings(values, codes) -> pd.Series:
+    """The string column ``values[codes]``, built by pandas' own take: a numpy array of Python
+    strings converted to pandas' string dtype cost ≈ 0.9 s a million rows per column (most of a
+    million-goal sweep's table time), the take ≈ 0.05 s."""
+    return pd.Series(list(values), dtype="str").take(np.asarray(codes)).reset_index(drop=True)
+
+
+def _constant(n: int, value):
+    """A column of ``n`` copies of ``value`` (a string column through :func:`_strings`)."""
+    if isinstance(value, str):
+        return _strings([value], np.zeros(n, np.intp))
+    return np.full(n, value)
+
+
 def _per_bulge(table: pd.DataFrame) -> pd.DataFrame:
     """``max_dev_screw_rel_bulge``, ``max_dev_line_rel_bulge``: the largest deviations divided
     by the trial's ``screw_bulge`` (0 where the bulge is under 1 µm: screw and line coincide)."""
@@ -361,11 +375,13 @@ def failure_causes(model, table: pd.DataFrame, block: int | None = None) -> pd.D
     valid = table["valid"].to_numpy(bool) if "valid" in table else np.ones(len(table), bool)
     diverged = table["diverged"].to_numpy(bool)
     converged = table["converged"].to_numpy(bool)
-    cause = np.select(
+    causes = [*FAILURES[1:3], "none", "joint_limit", "singular", "timeout"]
+    code = np.select(
         [~valid, diverged, converged, margin <= LIMIT_MARGIN, sigma < SINGULAR_SIGMA],
-        list(FAILURES[1:3]) + ["none", "joint_limit", "singular"],
-        "timeout",
+        range(5),
+        5,
     )
+    cause = _strings(causes, code).set_axis(table.index)
     return table.assign(sigma_min_final=sigma, limit_margin_final=margin, failure=cause)
 
 
@@ -703,28 +719,28 @@ def evaluate(
         for i, (c, g) in enumerate(pairs):
             cols: dict[str, Any] = {
                 "trial": np.arange(n) + int(trial_offset),
-                "controller": np.full(n, c.name),
-                "setting_index": np.full(n, i),
-                "setting": np.full(n, setting_label(g)),
+                "controller": _constant(n, c.name),
+                "setting_index": _constant(n, i),
+                "setting": _constant(n, setting_label(g)),
             }
             for name in GAIN_COLUMNS:
-                cols[name] = np.full(n, float(g[name]) if name in g else np.nan)
-            cols["plant"] = np.full(n, pname)
+                cols[name] = _constant(n, float(g[name]) if name in g else np.nan)
+            cols["plant"] = _constant(n, pname)
             for k in plant_names:
                 v = pcols.get(k, _missing_like(next(pc[k] for pc in plant_cols if k in pc)))
-                cols[k] = np.full(n, v)
+                cols[k] = _constant(n, v)
             cols.update(
-                dt=np.full(n, float(dt)),
-                steps=np.full(n, int(steps)),
-                seed=np.full(n, seed_value),
-                backend=np.full(n, backend),
-                tol_pos=np.full(n, float(tolerance[0])),
-                tol_rot=np.full(n, float(tolerance[1])),
-                damping=np.full(n, float(damping)),
-                solve_frame=np.full(n, solve.frame),
-                damping_scheme=np.full(n, solve.damping),
-                epsilon=np.full(n, float(solve.epsilon)),
-                lambda2_max=np.full(n, float(solve.lambda2_max)),
+                dt=_constant(n, float(dt)),
+                steps=_constant(n, int(steps)),
+                seed=_constant(n, seed_value),
+                backend=_constant(n, backend),
+                tol_pos=_constant(n, float(tolerance[0])),
+                tol_rot=_constant(n, float(tolerance[1])),
+                damping=_constant(n, float(damping)),
+                solve_frame=_constant(n, solve.frame),
+                damping_scheme=_constant(n, solve.damping),
+                epsilon=_constant(n, float(solve.epsilon)),
+                lambda2_max=_constant(n, float(solve.lambda2_max)),
             )
             cols.update(desc)
             cols.update(metrics_of[j, i])
