@@ -4,7 +4,8 @@ Modules:
     dqjax.dual         dual numbers and dual vectors (eqs. 2–10)
     dqjax.quat         rotation quaternions (w, x, y, z)
     dqjax.dq           unit dual quaternions: poses, screws, exp/log, ScLERP, error (eqs. 11–25)
-    dqjax.kinematics   Panda (or any serial hinge chain) from MuJoCo: FK, Jacobians, damped solve
+    dqjax.kinematics   the shipped arms (Panda, KUKA LWR 4, Barrett WAM) or any serial hinge chain
+                       from MuJoCo: FK, Jacobians, damped solve
     dqjax.controllers  the paper's twist laws (eqs. 31, 33/34, 40, 46, 47) and their registry
     dqjax.plants       ideal and lagging joint plants, velocity saturation, joint limits
     dqjax.goals        goal sequences of section 4.4.3
@@ -16,7 +17,8 @@ Modules:
     dqjax.tuning       gradient-based gain tuning through the closed loop
     dqjax.rendering    pictures and videos of trials (MuJoCo's offscreen renderer)
 
-Top level: ``panda()``, ``rollout(...)`` (``dqjax.loop.rollout``), ``evaluate(...)``,
+Top level: ``panda()``, ``robot(name)`` (a shipped arm: ``dqjax.kinematics.ROBOTS``),
+``rollout(...)`` (``dqjax.loop.rollout``), ``evaluate(...)``,
 ``render(...)`` (``dqjax.rendering.render``) and the
 most used names below.
 """
@@ -45,6 +47,7 @@ from dqjax.kinematics import (
     forward_kinematics,
     geometric_jacobian,
     panda,
+    robot,
     sample_configurations,
     spatial_jacobian,
 )
@@ -95,6 +98,7 @@ __all__ = [
     "render",
     "rendering",
     "results",
+    "robot",
     "rollout",
     "sample_configurations",
     "spatial_jacobian",

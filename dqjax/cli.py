@@ -22,6 +22,7 @@ from pathlib import Path
 from dqjax import config as _config
 from dqjax.config import ConfigError
 from dqjax.errors import InputError
+from dqjax.kinematics.chain import ROBOTS
 
 __all__ = ["main", "build_parser", "EXPERIMENTS", "run_experiments"]
 
@@ -153,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     a(
         "--robot",
         metavar="NAME|MJCF",
-        help=f"the arm: 'panda' or the path of an MJCF file ({d.robot})",
+        help=f"the arm: {', '.join(ROBOTS)} (the shipped arms) or the path of an MJCF file "
+        f"({d.robot})",
     )
     a("--site", metavar="NAME", help=f"end site of the chain in the model ({d.site})")
     a("--backend", choices=_config.BACKENDS, help=f"kinematics backend ({d.backend})")

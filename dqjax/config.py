@@ -25,6 +25,7 @@ from typing import Any
 from dqjax import defaults
 from dqjax.controllers import BASELINES, CONTROLLERS, PAPER_CONTROLLERS
 from dqjax.errors import InputError
+from dqjax.kinematics.chain import ROBOTS
 from dqjax.kinematics.solve import DAMPING_SCHEMES as _DAMPING_SCHEMES
 from dqjax.kinematics.solve import SOLVE_FRAMES as _SOLVE_FRAMES
 from dqjax.plants import PLANTS as _PLANTS
@@ -113,7 +114,8 @@ class SweepConfig:
         pos_tol: convergence tolerance on the position error [m].
         rot_tol: convergence tolerance on the rotation error [rad].
         seed: PRNG seed of the trial sampler.
-        robot: the arm: ``"panda"`` (the shipped model) or the path of an MJCF file.
+        robot: the arm: a shipped arm's name (``dqjax.kinematics.ROBOTS``: ``"panda"``,
+            ``"kuka_lw4"``, ``"barrett_wam"``) or the path of an MJCF file.
         site: the end site of the chain in the robot's model.
         backend: kinematics backend, ``"dq"`` or ``"mjx"``.
         damping: ``z`` of the constant damping scheme (``dqjax.defaults.DAMPING``).
@@ -412,7 +414,11 @@ def validate(cfg: SweepConfig) -> None:
         ),
         ("epsilon", cfg.epsilon > 0, "a positive singular-value threshold"),
         ("lambda2_max", cfg.lambda2_max > 0, "a positive damping λ²_max"),
-        ("robot", bool(str(cfg.robot).strip()), "'panda' or the path of an MJCF file"),
+        (
+            "robot",
+            bool(str(cfg.robot).strip()),
+            f"one of {', '.join(ROBOTS)} or the path of an MJCF file",
+        ),
         ("site", bool(str(cfg.site).strip()), "the name of the end site"),
         ("trials", cfg.trials >= 1, "a positive number of trials"),
         ("trials", cfg.trials <= MAX_TRIALS, f"at most {_sci(MAX_TRIALS)} trials"),

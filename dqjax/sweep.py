@@ -607,16 +607,20 @@ class SweepContext:
 
 
 def robot_chain(cfg: SweepConfig):
-    """The kinematic chain of ``cfg.robot`` (``"panda"`` or an MJCF file) to ``cfg.site``."""
-    from dqjax.kinematics import chain_from_mujoco, panda  # noqa: PLC0415
+    """The kinematic chain of ``cfg.robot`` (a shipped arm's name, ``dqjax.kinematics.ROBOTS``, or
+    an MJCF file) to ``cfg.site``."""
+    from dqjax.kinematics import ROBOTS, chain_from_mujoco, mjcf_path, robot  # noqa: PLC0415
 
-    if cfg.robot == "panda" and cfg.site == "flange":
-        return panda()
+    if cfg.robot in ROBOTS and cfg.site == "flange":
+        return robot(cfg.robot)
     import mujoco  # noqa: PLC0415
 
-    path = Path(panda_path() if cfg.robot == "panda" else cfg.robot)
+    path = Path(mjcf_path(cfg.robot) if cfg.robot in ROBOTS else cfg.robot)
     if not path.is_file():
-        raise ConfigError(f"robot: expected 'panda' or the path of an MJCF file, got {cfg.robot!r}")
+        raise ConfigError(
+            f"robot: expected one of {', '.join(ROBOTS)} or the path of an MJCF file, "
+            f"got {cfg.robot!r}"
+        )
     try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as exc:
@@ -626,12 +630,6 @@ def robot_chain(cfg: SweepConfig):
         return chain_from_mujoco(model, site=cfg.site)
     except ValueError as exc:
         raise ConfigError(f"robot {str(path)!r}: {exc}") from None
-
-
-def panda_path() -> str:
-    from dqjax.kinematics import panda_mjcf_path  # noqa: PLC0415
-
-    return panda_mjcf_path()
 
 
 def sample_trials(cfg: SweepConfig, chain):

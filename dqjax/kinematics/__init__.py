@@ -1,6 +1,7 @@
 """Robot-arm kinematics from a MuJoCo model: chains, backends, damped least squares, limits.
 
     chain = panda()                                   # the shipped Franka Panda
+    chain = robot("kuka_lw4")                         # a shipped arm by name (ROBOTS)
     chain = chain_from_mujoco(mj_model, site="flange")
     pose, J_s = kinematics(chain, q)                  # (..., 8), (..., 6, n)
     q_dot = damped_solve(J_s, xi)                     # q̇ = Jᵀ (J Jᵀ + z I)⁻¹ ξ
@@ -17,7 +18,15 @@ from dqjax.kinematics.api import (
     spatial_jacobian,
     spatial_to_geometric,
 )
-from dqjax.kinematics.chain import Chain, chain_from_mujoco, panda, panda_mjcf_path
+from dqjax.kinematics.chain import (
+    ROBOTS,
+    Chain,
+    chain_from_mujoco,
+    mjcf_path,
+    panda,
+    panda_mjcf_path,
+    robot,
+)
 from dqjax.kinematics.limits import (
     clamp_to_limits,
     clamp_velocity,
@@ -30,6 +39,7 @@ from dqjax.kinematics.solve import DEFAULT_DAMPING, damped_solve
 __all__ = [
     "BACKENDS",
     "Chain",
+    "ROBOTS",
     "DEFAULT_DAMPING",
     "chain_from_mujoco",
     "clamp_to_limits",
@@ -40,8 +50,10 @@ __all__ = [
     "geometric_to_spatial",
     "kinematics",
     "limit_violations",
+    "mjcf_path",
     "panda",
     "panda_mjcf_path",
+    "robot",
     "sample_configurations",
     "spatial_jacobian",
     "spatial_to_geometric",

@@ -5,6 +5,9 @@ each hinge in the base frame at ``q = 0`` (math.md §6), the flange pose ``q̂_h
 the joints' position and velocity limits. Everything is read from the ``MjModel`` (joint axes
 ``xaxis`` and anchors ``xanchor`` and the site pose after ``mj_kinematics`` at ``qpos = 0``), so a
 model is never typed in twice.
+
+The shipped arms (:data:`ROBOTS`: the Franka Panda, the KUKA LWR 4 and the Barrett WAM, MJCF files
+built from their published DH tables) load by name with :func:`robot`.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib.resources
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import jax
@@ -20,7 +25,7 @@ import numpy as np
 
 from dqjax.errors import InputError, InputTypeError
 
-__all__ = ["Chain", "chain_from_mujoco", "panda", "panda_mjcf_path"]
+__all__ = ["ROBOTS", "Chain", "chain_from_mujoco", "mjcf_path", "panda", "panda_mjcf_path", "robot"]
 
 
 class _Static:
@@ -258,9 +263,41 @@ def chain_from_mujoco(
     )
 
 
+ROBOTS: Mapping[str, str] = MappingProxyType(
+    {
+        "panda": "panda.xml",
+        "kuka_lw4": "kuka_lw4.xml",
+        "barrett_wam": "barrett_wam.xml",
+    }
+)
+"""The shipped arms, name -> MJCF file in ``dqjax/assets`` (the one registry of robots: read by
+:func:`robot`, ``SweepConfig.robot`` and ``dqjax sweep --robot``). Each file's header gives its
+DH table, limits and sources; ``docs/kinematics.md`` lists them."""
+
+
+def _robot_name(name) -> str:
+    if not isinstance(name, str):
+        raise InputTypeError(f"robot name must be a str, got {type(name).__name__}")
+    if name not in ROBOTS:
+        raise InputError(
+            f"unknown robot {name!r}; the shipped robots are {', '.join(ROBOTS)} (an arm of your "
+            "own: load its MJCF file with chain_from_mujoco)"
+        )
+    return name
+
+
+def mjcf_path(name: str = "panda") -> str:
+    """Path of a shipped arm's MJCF file (``dqjax/assets/<file>`` of :data:`ROBOTS`).
+
+    Raises:
+        ValueError: ``name`` is not in :data:`ROBOTS` (the message lists them).
+    """
+    return str(importlib.resources.files("dqjax").joinpath("assets", ROBOTS[_robot_name(name)]))
+
+
 def panda_mjcf_path() -> str:
     """Path of the shipped Panda MJCF file (``dqjax/assets/panda.xml``)."""
-    return str(importlib.resources.files("dqjax").joinpath("assets", "panda.xml"))
+    return mjcf_path("panda")
 
 
 def is_concrete(chain: Chain) -> bool:
@@ -269,8 +306,27 @@ def is_concrete(chain: Chain) -> bool:
     return all(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(chain))
 
 
-@functools.lru_cache(maxsize=1)
-def panda() -> Chain:
-    """The :class:`Chain` of the shipped Franka Panda (7 hinges, site ``"flange"``); cached."""
-    model = mujoco.MjModel.from_xml_path(panda_mjcf_path())
+def robot(name: str = "panda") -> Chain:
+    """The :class:`Chain` of a shipped arm to its site ``"flange"``, by name; cached (the same
+    object for every call with the same name).
+
+    ``"panda"`` (Franka Emika Panda), ``"kuka_lw4"`` (KUKA LWR 4), ``"barrett_wam"`` (Barrett WAM,
+    7 DoF): :data:`ROBOTS`; 7 hinges each, with their published position limits and, where
+    published, speed, acceleration and jerk limits (``inf`` where not; ``docs/kinematics.md``).
+
+    Raises:
+        ValueError: unknown name (the message lists the shipped robots).
+    """
+    return _robot(_robot_name(name))
+
+
+@functools.cache
+def _robot(name: str) -> Chain:
+    model = mujoco.MjModel.from_xml_path(mjcf_path(name))
     return chain_from_mujoco(model, site="flange")
+
+
+def panda() -> Chain:
+    """The :class:`Chain` of the shipped Franka Panda (7 hinges, site ``"flange"``); cached
+    (``robot("panda")``)."""
+    return robot("panda")
