@@ -37,6 +37,7 @@ EXPERIMENTS = (
     "theory_checks",
     "panda_limits",
     "baselines",
+    "arms",
 )
 
 

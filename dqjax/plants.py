@@ -512,7 +512,11 @@ def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
 
     Args:
         chain: a :class:`dqjax.kinematics.Chain` with position, velocity, acceleration and jerk
-            limits (default: the shipped Panda, ``dqjax.kinematics.panda()``).
+            limits (default: the shipped Panda, ``dqjax.kinematics.panda()``). ``inf`` is no
+            limit: without a finite speed limit the command is not scaled; without finite
+            acceleration and jerk limits (the shipped KUKA LWR 4 and Barrett WAM) the speed limit
+            is reached within one step, the jerk is free and the joint is not braked before its
+            position limits (only the hard stop acts there; docs/kinematics.md, "More arms").
         mode: ``"scale"`` (default: the whole command scaled, so the commanded joint-space
             direction and the path stay those of the law) or ``"clip"`` (per joint, as libfranka).
         tau: default lag time constant (s, ≥ 0; traced, ``params["tau"]``); 0: exact tracking.
