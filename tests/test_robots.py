@@ -140,8 +140,8 @@ def test_sweep_robot_by_name_or_mjcf(tmp_path):
     assert sweep.robot_chain(cfg) is robot("kuka_lw4")
     by_path = sweep.robot_chain(config.SweepConfig(robot=mjcf_path("barrett_wam")))
     np.testing.assert_array_equal(by_path.screws, robot("barrett_wam").screws)
-    other_site = sweep.robot_chain(config.SweepConfig(robot="barrett_wam", site="flange"))
-    assert other_site is robot("barrett_wam")
+    with pytest.raises(config.ConfigError, match="barrett_wam.xml.*site 'tool'.*flange"):
+        sweep.robot_chain(config.SweepConfig(robot="barrett_wam", site="tool"))
     with pytest.raises(config.ConfigError, match="panda, kuka_lw4, barrett_wam"):
         sweep.robot_chain(config.SweepConfig(robot="ur5"))
 
@@ -169,11 +169,12 @@ def test_panda_plant_without_acceleration_limits(name):
     assert np.all((q >= chain.lower) & (q <= chain.upper))
 
 
-@pytest.mark.parametrize("name", NEW_ARMS)
-def test_evaluate_on_each_arm(name):
-    """A tiny evaluation (8 trials, 0.5 s, the default ``"panda"`` plant) on each arm finishes
-    with finite metrics and known failure causes."""
-    chain = robot(name)
+def test_evaluate_on_kuka():
+    """A tiny evaluation (8 trials, 0.5 s, the default ``"panda"`` plant) on the KUKA LWR 4
+    finishes with finite metrics and known failure causes (the evaluator, descriptors and failure
+    causes included; test_rollout_on_wam runs the closed loop alone on the other new arm: each
+    arm's compiled loop costs ~12 s of CPU, the evaluator's extra programs ~8 s more)."""
+    chain = robot("kuka_lw4")
     tr = trials.configuration_goals(chain, jax.random.PRNGKey(0), 8, dtype="float32")
     res = results.evaluate(
         chain, tr, controllers=("proportional",), gains={"k_r": 2.0, "k_t": 2.0}, steps=485
@@ -185,3 +186,20 @@ def test_evaluate_on_each_arm(name):
     assert set(table["failure"]) <= set(results.FAILURES)
     assert not table["diverged"].any()
     assert np.isfinite(res.summary["joint_travel_median"]).all()
+
+
+def test_rollout_on_wam():
+    """The closed loop (8 trials, 0.5 s, the default ``"panda"`` plant) on the Barrett WAM:
+    finite metrics, the joints within their limits at the end."""
+    chain = robot("barrett_wam")
+    tr = trials.configuration_goals(chain, jax.random.PRNGKey(0), 8, dtype="float32")
+    out = dqjax.rollout(chain, "proportional", {"k_r": 2.0, "k_t": 2.0}, tr.q0, tr.goal, steps=485)
+    m = {k: np.asarray(v) for k, v in out.metrics.items()}
+    for name in ("max_dev_screw", "max_dev_line", "joint_travel", "peak_omega", "final_err_norm"):
+        assert np.all(np.isfinite(m[name])), name
+    assert not m["diverged"].any()
+    q = np.stack([m[f"final_q_{i + 1}"] for i in range(7)], axis=-1)
+    assert np.all((q >= chain.lower - 1e-6) & (q <= chain.upper + 1e-6))
+    # 0.5 s at k = 2 removes 1 − e^(−1) of the error screw (math.md §4): it shrank on every trial
+    start = dq.log(dq.error(tr.goal, dqjax.forward_kinematics(chain, tr.q0)))
+    assert np.all(m["final_err_norm"] < np.linalg.norm(np.asarray(start), axis=-1))
