@@ -36,6 +36,7 @@ from dqjax.errors import InputError, InputTypeError
 from dqjax.kinematics.chain import is_concrete
 from dqjax.kinematics.solve import Solve
 from dqjax.loop import accumulate as A
+from dqjax.loop.kernel import Pallas, as_kernel, check_config, kernel_scan
 from dqjax.loop.objective import Objective
 from dqjax.loop.step import StepConfig, StepParams, init_carry, step
 from dqjax.parallel import split_over_devices
@@ -81,6 +82,7 @@ class _Static(NamedTuple):
     record_every: int | None
     unroll: int
     chunk: int  # steps per rematerialised chunk (differentiable configuration)
+    kernel: Pallas | None = None  # the fused Pallas kernel (None: the XLA scan)
 
 
 def remat_chunk(iterations: int) -> int:
@@ -147,6 +149,10 @@ def _core(chain, gains, q0, goal, scalars, plant_params, law, *, static: _Static
                 jnp.zeros((T, B), dtype),
             )
 
+        if static.kernel is not None:
+            loop, rec = kernel_scan(cfg, chain, params, carry, goal_final, N, r, static.kernel)
+            return _finish(cfg, loop, rec, n)
+
         def body(c):
             loop, rec = c
             k = loop.k
@@ -167,23 +173,29 @@ def _core(chain, gains, q0, goal, scalars, plant_params, law, *, static: _Static
             return loop, rec
 
         loop, rec = _scan(body, (carry, rec0), N + 1, static)
-        out = A.finish(loop.acc)  # the last iteration sampled the final pose at t_N
-        for i in range(n):  # where the arm ended (a diverged trial: its last good configuration)
-            q_end = loop.state.q[i]
-            out[f"final_q_{i + 1}"] = jnp.where(jnp.isfinite(q_end), q_end, 0.0)  # NaN start: 0
-        if cfg.sequence:
-            out["goal_index"] = loop.goal_index
-        terms = A.objective_terms(loop.acc) if cfg.objective is not None else None
-        if rec is not None:
-            # (T, n, B) -> (B, T, n); (T, 8, B) -> (B, T, 8); (T, B) -> (B, T)
-            rec = (rec[0].transpose(2, 0, 1), rec[1].transpose(2, 0, 1), rec[2].T)
-        return out, rec, terms
+        return _finish(cfg, loop, rec, n)
+
+
+def _finish(cfg: StepConfig, loop, rec, n: int):
+    """The metrics, records and objective terms from the carry after the last iteration."""
+    out = A.finish(loop.acc)  # the last iteration sampled the final pose at t_N
+    for i in range(n):  # where the arm ended (a diverged trial: its last good configuration)
+        q_end = loop.state.q[i]
+        out[f"final_q_{i + 1}"] = jnp.where(jnp.isfinite(q_end), q_end, 0.0)  # NaN start: 0
+    if cfg.sequence:
+        out["goal_index"] = loop.goal_index
+    terms = A.objective_terms(loop.acc) if cfg.objective is not None else None
+    if rec is not None:
+        # (T, n, B) -> (B, T, n); (T, 8, B) -> (B, T, 8); (T, B) -> (B, T)
+        rec = (rec[0].transpose(2, 0, 1), rec[1].transpose(2, 0, 1), rec[2].T)
+    return out, rec, terms
 
 
 def _differentiable(static: _Static) -> _Static:
     return static._replace(
         cfg=static.cfg._replace(differentiable=True),
         chunk=remat_chunk(static.steps + 1),
+        kernel=None,  # gradients: always through the XLA path (the kernel has no VJP)
     )
 
 
@@ -451,6 +463,8 @@ def _prepare(
     normalize_goal=False,
     solve=None,
     controller_index=None,
+    kernel=None,
+    steps_per_kernel=None,
 ) -> _Prepared:
     """Check and flatten the arguments of :func:`rollout` (and :func:`run_objective`)."""
     ctrls = _controllers(controller)
@@ -522,7 +536,15 @@ def _prepare(
         solve_frame=solve.frame,
         damping_scheme=solve.damping,
     )
-    static = _Static(cfg, steps, record_every, unroll, remat_chunk(steps + 1))
+    kernel_opts = as_kernel(kernel, steps_per_kernel)
+    if kernel_opts is not None:
+        check_config(cfg, is_concrete(model))
+        if record_every is not None and record_every % kernel_opts.steps:
+            raise InputError(
+                f"with kernel='pallas', record_every={record_every} must be a multiple of "
+                f"steps_per_kernel={kernel_opts.steps}"
+            )
+    static = _Static(cfg, steps, record_every, unroll, remat_chunk(steps + 1), kernel_opts)
     g_tol = defaults.GOAL_TOLERANCE if goal_tolerance is None else goal_tolerance
     numbers = (dt, tolerance[0], tolerance[1], damping, g_tol, solve.epsilon, solve.lambda2_max)
     scalars = tuple(jnp.asarray(x, dtype) for x in numbers)
@@ -583,6 +605,8 @@ def rollout(
     controller_index: ArrayLike | None = None,
     devices=None,
     compile_only: bool = False,
+    kernel: str | Pallas = "xla",
+    steps_per_kernel: int | None = None,
 ) -> Rollout | None:
     """Run a batch of closed-loop pose-to-pose trials and return their metrics (and recordings).
 
@@ -636,6 +660,14 @@ def rollout(
             with arguments of the same shapes runs at once) and return ``None`` without running
             it; for compiling while something else runs (``dqjax sweep`` compiles its rollout
             while it samples the trials).
+        kernel: ``"xla"`` (default: the step as a ``lax.scan`` of XLA fusions, the reference) or
+            ``"pallas"`` (GPU: the fused multi-step Pallas kernel of :mod:`dqjax.loop.kernel`,
+            ``steps_per_kernel`` steps per call with the carry on chip; the same numbers to float
+            rounding), or a :class:`dqjax.loop.kernel.Pallas` with its options (block size,
+            ``num_warps``, ``interpret=True`` to run it on CPU). Not for goal sequences, the
+            ``"mjx"`` backend or a traced chain; ``record_every`` must be a multiple of
+            ``steps_per_kernel``. ``jax.grad`` works: its backward pass runs the XLA path.
+        steps_per_kernel: ``K`` of the pallas kernel (default ``Pallas.steps``).
 
     Returns:
         A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array.
@@ -667,7 +699,10 @@ def rollout(
         normalize_goal=normalize_goal,
         solve=solve,
         controller_index=controller_index,
+        kernel=kernel,
+        steps_per_kernel=steps_per_kernel,
     )
+    _check_kernel_platform(prep.static.kernel, devices)
     if compile_only:
         return _execute(model, prep, devices, compile_only=True)
     out, records, _ = _execute(model, prep, devices)
@@ -687,6 +722,21 @@ def rollout(
         error_norm=err_rec.reshape(*batch, T),
         metrics=out,
     )
+
+
+def _check_kernel_platform(kernel: Pallas | None, devices) -> None:
+    """The pallas kernel lowers to Triton (GPU); on CPU only its interpret mode runs."""
+    if kernel is None or kernel.interpret:
+        return
+    if devices is None or isinstance(devices, str | int):
+        platform = jax.default_backend()
+    else:
+        platform = next(iter(devices)).platform
+    if platform not in ("gpu", "cuda", "rocm"):
+        raise InputError(
+            f"kernel='pallas' runs on a GPU (Triton); the platform here is {platform!r}: use "
+            "kernel='xla', or kernel=dqjax.loop.kernel.Pallas(interpret=True) (slow; for tests)"
+        )
 
 
 def _objective_core(chain, gains, q0, goal, scalars, plant_params, law, static: _Static):
