@@ -7,6 +7,8 @@ J_g conversion (decoupled), damped solve, plant integration and every metric acc
     python benchmarks/bench_rollout.py --batch 1048576 --steps 200 --mjx-batch 65536   # GPU
     python benchmarks/bench_rollout.py --backends dq --controllers proportional --unroll 1 2 4
     python benchmarks/bench_rollout.py --backends dq --controllers proportional decoupled mixed
+    python benchmarks/bench_rollout.py --backends dq --batch 1048576 --steps 200 \
+        --kernels xla pallas --steps-per-kernel 50 --no-compile-time --processes 0   # GPU kernel
 
 ``mixed`` is every registered controller in one program, rows interleaved (as a sweep runs them:
 each row's law selected from all of them); beside the single laws it gives the per-step cost of
@@ -85,11 +87,13 @@ def _laws(controller: str, batch: int) -> tuple:
     return laws, np.arange(batch) % len(laws)
 
 
-def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop="default"):
+def bench(
+    chain, controller, backend, batch, steps, dtype, unroll, repeats, loop="default", kernel="xla"
+):
     R = importlib.import_module("dqjax.loop")
 
     q0, goal = _trials(chain, batch, dtype)
-    kw = dict(steps=steps, backend=backend, unroll=unroll, **_loop_kwargs(loop))
+    kw = dict(steps=steps, backend=backend, unroll=unroll, kernel=kernel, **_loop_kwargs(loop))
     name = controller
     controller, kw["controller_index"] = _laws(controller, batch)
     t0 = time.perf_counter()
@@ -104,9 +108,10 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop
         jax.block_until_ready(out.metrics)
         times.append(time.perf_counter() - t0)
     run = float(np.median(times))
-    return {
+    row = {
         "controller": name,
         "backend": backend,
+        "kernel": _kernel_name(kernel),
         "batch": batch,
         "steps": steps,
         "dtype": str(jnp.dtype(dtype)),
@@ -118,6 +123,37 @@ def bench(chain, controller, backend, batch, steps, dtype, unroll, repeats, loop
         "converged_frac": float(np.mean(np.asarray(out.metrics["converged"]))),
         "diverged_frac": float(np.mean(np.asarray(out.metrics["diverged"]))),
     }
+    if not isinstance(kernel, str):
+        row.update(
+            steps_per_kernel=kernel.steps,
+            block=kernel.block,
+            num_warps=kernel.num_warps,
+            interpret=kernel.interpret,
+        )
+    return row, {k: np.asarray(v) for k, v in out.metrics.items()}
+
+
+def _kernel_name(kernel) -> str:
+    return kernel if isinstance(kernel, str) else "pallas"
+
+
+def compare_metrics(ref: dict, other: dict) -> dict:
+    """Per metric, how far the pallas kernel's values are from the XLA path's (same trials, same
+    gains): the largest absolute difference of a float metric (and the largest relative to the
+    metric's scale), the number of differing trials of a count or flag."""
+    out = {}
+    for k, a in ref.items():
+        b = other[k]
+        if a.dtype == bool or np.issubdtype(a.dtype, np.integer):
+            out[k] = {"differing_trials": int(np.sum(a != b))}
+        else:
+            diff = np.abs(a.astype(np.float64) - b.astype(np.float64))
+            scale = float(np.max(np.abs(a))) or 1.0
+            out[k] = {
+                "max_abs": float(np.max(diff)),
+                "max_rel_to_scale": float(np.max(diff)) / scale,
+            }
+    return out
 
 
 # Worker side of the process rows (dqjax.parallel.CoreWorkers): the shard stays in the worker.
@@ -227,6 +263,21 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-compile-time", action="store_true")
     p.add_argument(
+        "--kernels",
+        nargs="+",
+        default=["xla"],
+        choices=["xla", "pallas"],
+        help="xla: the lax.scan of XLA fusions; pallas: the fused multi-step Pallas kernel (GPU; "
+        "on CPU only with --interpret, slow); both on the same trials, and the pallas metrics "
+        "compared with the xla ones (JSON 'kernel_check')",
+    )
+    p.add_argument("--steps-per-kernel", nargs="+", type=int, default=[50], help="K (pallas)")
+    p.add_argument("--block", nargs="+", type=int, default=[128], help="trials per program")
+    p.add_argument("--num-warps", nargs="+", type=int, default=[None], help="Triton warps")
+    p.add_argument(
+        "--interpret", action="store_true", help="run pallas in interpret mode (CPU; tests)"
+    )
+    p.add_argument(
         "--loops",
         nargs="+",
         default=["default"],
@@ -260,27 +311,71 @@ def main(argv=None):
     from dqjax.kinematics import panda
 
     chain = panda()
-    rows = []
+    from dqjax.loop.kernel import Pallas
+
+    kernels: list = []
+    for name in args.kernels:
+        if name == "xla":
+            kernels.append("xla")
+            continue
+        if jax.default_backend() == "cpu" and not args.interpret:
+            print("pallas skipped: the kernel needs a GPU (or --interpret, slow)", flush=True)
+            continue
+        for K, blk, nw in itertools.product(args.steps_per_kernel, args.block, args.num_warps):
+            kernels.append(Pallas(steps=K, block=blk, num_warps=nw, interpret=args.interpret))
+    rows, checks = [], []
     for backend in args.backends:
         batch = args.batch if backend == "dq" else args.mjx_batch
         steps = args.steps if backend == "dq" else args.mjx_steps
         for loop, controller in itertools.product(args.loops, args.controllers):
+            reference = None
             for unroll in args.unroll if backend == "dq" else [1]:
-                r = bench(
-                    chain, controller, backend, batch, steps, dtype, unroll, args.repeats, loop
-                )
-                rows.append(r)
-                print(
-                    f"{backend:4s} {loop:7s} {controller:13s} B={batch:8d} steps={steps:5d} "
-                    f"unroll={unroll} "
-                    f"{r['trial_steps_per_s']:10.3e} trial-steps/s  run {r['run_s']:.3f}s  "
-                    f"first call {r['run_s'] + r['compile_s']:.2f}s",
-                    flush=True,
-                )
+                for kernel in kernels if backend == "dq" else ["xla"]:
+                    if not isinstance(kernel, str) and unroll != args.unroll[0]:
+                        continue  # unroll does not apply to the kernel
+                    r, metrics = bench(
+                        chain, controller, backend, batch, steps, dtype, unroll, args.repeats,
+                        loop, kernel,
+                    )  # fmt: skip
+                    rows.append(r)
+                    if kernel == "xla" and reference is None:
+                        reference = metrics
+                    elif kernel != "xla" and reference is not None:
+                        diff = compare_metrics(reference, metrics)
+                        checks.append({
+                            "controller": controller, "loop": loop, "batch": batch,
+                            "steps": steps, "kernel": r, "metrics": diff,
+                        })  # fmt: skip
+                    extra = ""
+                    if not isinstance(kernel, str):
+                        extra = f" K={kernel.steps} block={kernel.block} warps={kernel.num_warps}"
+                    print(
+                        f"{backend:4s} {loop:7s} {controller:13s} B={batch:8d} steps={steps:5d} "
+                        f"unroll={unroll} {_kernel_name(kernel)}{extra} "
+                        f"{r['trial_steps_per_s']:10.3e} trial-steps/s  run {r['run_s']:.3f}s  "
+                        f"first call {r['run_s'] + r['compile_s']:.2f}s",
+                        flush=True,
+                    )
+    for c in checks:
+        worst = max((m.get("max_rel_to_scale", 0.0), k) for k, m in c["metrics"].items())
+        counts = {
+            k: m["differing_trials"] for k, m in c["metrics"].items() if m.get("differing_trials")
+        }
+        print(
+            f"pallas vs xla, {c['controller']} K={c['kernel'].get('steps_per_kernel')}: largest "
+            f"float difference {worst[0]:.2e} of the scale ({worst[1]}); differing counts/flags "
+            f"{counts or 'none'}",
+            flush=True,
+        )
     from dqjax.parallel import CoreWorkers, available_cores
 
     n_proc = len(available_cores()) if args.processes is None else args.processes
-    if "dq" in args.backends and jax.default_backend() == "cpu" and n_proc > 0:
+    if (
+        "dq" in args.backends
+        and jax.default_backend() == "cpu"
+        and n_proc > 0
+        and "xla" in args.kernels
+    ):
         with CoreWorkers(n_proc, x64=args.dtype == "float64") as pool:
             for loop, controller in itertools.product(args.loops, args.controllers):
                 r = bench_processes(
@@ -319,6 +414,7 @@ def main(argv=None):
         "cpu_count": os.cpu_count(),
         "devices": [str(d) for d in jax.devices()],
         "results": rows,
+        "kernel_check": checks,
         "compile": compiles,
     }
     out = Path(args.out or Path(__file__).parent / "results" / f"rollout_{device}.json")
@@ -334,6 +430,8 @@ def main(argv=None):
             if "processes" in r
             else f"one process, {len(jax.devices())} device(s)"
         )
+        if r.get("kernel") == "pallas":
+            how += f", pallas K={r['steps_per_kernel']} block={r['block']}"
         print(
             f"{r['backend']:8s} {r['loop']:8s} {r['controller']:14s} {r['batch']:9d} {rate:14.3e}"
             f"  {how}"
