@@ -129,6 +129,8 @@ def test_pallas_kernel_errors():
             CHAIN, "proportional", None, q0, jnp.stack([goal, goal], 1), steps=10,
             kernel=Pallas(interpret=True),
         )  # fmt: skip
+    with pytest.raises(InputError, match="PAPER_CONTROLLERS"):
+        dqjax.rollout(CHAIN, "dqr_pose", None, q0, goal, steps=10, kernel=Pallas(interpret=True))
     with pytest.raises(InputError, match="power of two"):
         as_kernel(Pallas(block=96))
     with pytest.raises(InputError, match="kernel must be"):

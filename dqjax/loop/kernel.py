@@ -96,6 +96,12 @@ def check_config(cfg: StepConfig, chain_is_concrete: bool) -> None:
         raise InputError("kernel='pallas' does not support goal sequences (use kernel='xla')")
     if cfg.objective is not None:
         raise InputError("kernel='pallas' does not accumulate the tuning objective")
+    other = [c.name for c in cfg.controllers if c.context or c.jacobian == "pose"]
+    if other:
+        raise InputError(
+            f"kernel='pallas' runs the paper's twist laws (dqjax.controllers.PAPER_CONTROLLERS); "
+            f"not {other} (use kernel='xla')"
+        )
     if not chain_is_concrete:
         raise InputError("kernel='pallas' needs a concrete chain (numpy data), not a traced one")
 

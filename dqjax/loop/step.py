@@ -389,7 +389,12 @@ def _bounds(cfg: StepConfig, params: StepParams, dtype):
     )
     if all(cfg.bounded):
         return bounds
-    counts = jnp.asarray(np.asarray(cfg.bounded))[params.law]
+    # each row's law's flag, by element-wise selection (no gather: the Pallas kernel lowers none)
+    counts = functools.reduce(
+        lambda acc, i: jnp.where(params.law == i, cfg.bounded[i], acc),
+        range(1, len(cfg.bounded)),
+        jnp.full(params.law.shape, cfg.bounded[0]),
+    )
     return tuple(jnp.where(counts, b, jnp.inf) for b in bounds)
 
 
