@@ -8,9 +8,13 @@
 - :mod:`dqjax.loop.rollout`: :func:`rollout` (the scan, recording, device split, gradients) and
   :func:`run_objective` (the same scan, differentiable, with the objective's terms).
 - :mod:`dqjax.loop.objective`: :class:`Objective`, the weights of the tuning objective.
+- :mod:`dqjax.loop.kernel`: the fused multi-step GPU kernel (Pallas, Triton) that
+  ``rollout(kernel="pallas")`` runs instead of the scan of XLA fusions; :class:`Pallas` its
+  options. :mod:`dqjax.loop.rows` evaluates the step with joint vectors as rows (for Triton).
 """
 
 from dqjax.loop.accumulate import METRIC_NAMES, metric_names
+from dqjax.loop.kernel import Pallas
 from dqjax.loop.objective import TERMS, Objective
 from dqjax.loop.rollout import TOLERANCE, Rollout, rollout, run_objective, split_plant_options
 from dqjax.loop.step import StepConfig, StepParams, step
@@ -20,6 +24,7 @@ __all__ = [
     "TERMS",
     "TOLERANCE",
     "Objective",
+    "Pallas",
     "Rollout",
     "StepConfig",
     "StepParams",

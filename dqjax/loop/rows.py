@@ -76,8 +76,11 @@ def round_even(x):
     return jnp.where(r == 0, x * 0.0, r).astype(dtype)
 
 
+_TRACER = jax.core.Tracer
+
+
 def _is_tracer(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
+    return isinstance(x, _TRACER)
 
 
 def _const(x):
@@ -104,30 +107,31 @@ def _bind(prim, args, params):
             out = prim.bind(*args, **params)
         return [_const(o) for o in out] if prim.multiple_results else _const(out)
     args = [_literal(a) for a in args]
-    if prim is lax.select_n_p:  # the cases must have one shape
+    if prim.name == "select_n":  # the cases must have one shape
         shape = jnp.broadcast_shapes(*(np.shape(a) for a in args))
         args = [jnp.broadcast_to(a, shape) for a in args]
     return prim.bind(*args, **params)
 
 
+# Primitives are compared by name (stable across JAX versions; their objects move between modules).
+_FOLD = {
+    "reduce_sum": lambda a, b: a + b,
+    "reduce_max": jnp.maximum,
+    "reduce_min": jnp.minimum,
+    "reduce_and": jnp.logical_and,
+    "reduce_or": jnp.logical_or,
+}
+_BOOL_REDUCE = ("reduce_and", "reduce_or")
+
+
 def _fold(prim, rows):
-    op = {
-        lax.reduce_sum_p: lambda a, b: a + b,
-        lax.reduce_max_p: jnp.maximum,
-        lax.reduce_min_p: jnp.minimum,
-        lax.reduce_and_p: jnp.logical_and,
-        lax.reduce_or_p: jnp.logical_or,
-    }[prim]
-    return functools.reduce(op, rows)
-
-
-_REDUCE = (lax.reduce_sum_p, lax.reduce_max_p, lax.reduce_min_p, lax.reduce_and_p, lax.reduce_or_p)
+    return functools.reduce(_FOLD[prim.name], rows)
 
 
 def _reduce_bool(prim, x, axes):
     """``reduce_and``/``reduce_or`` (not lowered by Triton) as ``min``/``max`` on integers."""
     as_int = jnp.asarray(x).astype(jnp.int32)
-    out = jnp.min(as_int, axis=axes) if prim is lax.reduce_and_p else jnp.max(as_int, axis=axes)
+    out = jnp.min(as_int, axis=axes) if prim.name == "reduce_and" else jnp.max(as_int, axis=axes)
     return out != 0
 
 
@@ -245,14 +249,14 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
     has_rows = any(isinstance(x, Rows) for x in ins)
     multiple = prim.multiple_results
     if not has_rows:
-        if prim is lax.round_p:
+        if prim.name == "round":
             return [round_even(ins[0]) if _is_tracer(ins[0]) else _bind(prim, ins, params)]
-        if prim in (lax.reduce_and_p, lax.reduce_or_p) and _is_tracer(ins[0]):
+        if prim.name in _BOOL_REDUCE and _is_tracer(ins[0]):
             return [_reduce_bool(prim, ins[0], params["axes"])]
         if prim.name == "stack" and params.get("axis", None) == 0 and joint(eqn.outvars[0].aval):
             return [Rows(ins)]
         if (
-            prim is lax.broadcast_in_dim_p
+            prim.name == "broadcast_in_dim"
             and joint(eqn.outvars[0].aval)
             and 0 not in params["broadcast_dimensions"]
         ):
@@ -260,14 +264,14 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
             dims = tuple(d - 1 for d in params["broadcast_dimensions"])
             row = _bind(prim, ins, {**params, "shape": shape, "broadcast_dimensions": dims})
             return [Rows([row] * n)]
-        if prim is lax.concatenate_p and params["dimension"] == 0 and joint(eqn.outvars[0].aval):
+        if prim.name == "concatenate" and params["dimension"] == 0 and joint(eqn.outvars[0].aval):
             if all(np.shape(x)[0] == 1 for x in ins):
                 return [Rows(_row(x, 0, np.ndim(x)) for x in ins)]
         out = _bind(prim, ins, params)
         return list(out) if multiple else [out]
     # some input holds rows
     x = ins[0]
-    if prim is lax.slice_p and isinstance(x, Rows):
+    if prim.name == "slice" and isinstance(x, Rows):
         start, limit = params["start_indices"], params["limit_indices"]
         strides = params["strides"]
         shape = eqn.invars[0].aval.shape
@@ -278,17 +282,17 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
             r = x.rows[start[0]]
             return [lax.expand_dims(r, (0,)) if _is_tracer(r) else np.asarray(r)[None]]
         raise NotImplementedError(f"slice of joint rows {params}")
-    if prim is lax.squeeze_p and isinstance(x, Rows):
+    if prim.name == "squeeze" and isinstance(x, Rows):
         if 0 in params["dimensions"]:
             raise NotImplementedError("squeeze of the joint axis")
         dims = tuple(d - 1 for d in params["dimensions"])
         return [Rows(_bind(prim, [r], {"dimensions": dims}) for r in x.rows)]
-    if prim is lax.reshape_p and isinstance(x, Rows):
+    if prim.name == "reshape" and isinstance(x, Rows):
         new = params["new_sizes"]
         if new[0] != n or params.get("dimensions") is not None:
             raise NotImplementedError(f"reshape of joint rows to {new}")
         return [Rows(_bind(prim, [r], {**params, "new_sizes": tuple(new[1:])}) for r in x.rows)]
-    if prim is lax.broadcast_in_dim_p and isinstance(x, Rows):
+    if prim.name == "broadcast_in_dim" and isinstance(x, Rows):
         dims = params["broadcast_dimensions"]
         if not dims or dims[0] != 0 or params["shape"][0] != n:
             raise NotImplementedError(f"broadcast of joint rows {params}")
@@ -298,7 +302,7 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
             "broadcast_dimensions": tuple(d - 1 for d in dims[1:]),
         }
         return [Rows(_bind(prim, [r], sub_params) for r in x.rows)]
-    if prim in _REDUCE and isinstance(x, Rows):
+    if prim.name in _FOLD and isinstance(x, Rows):
         axes = tuple(params["axes"])
         rest = tuple(a - 1 for a in axes if a != 0)
         if 0 in axes:
@@ -307,7 +311,7 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
                 rows = [_eval_eqn_reduce(prim, r, rest, params) for r in rows]
             return [_fold(prim, rows)]
         return [Rows(_eval_eqn_reduce(prim, r, rest, params) for r in x.rows)]
-    if prim is lax.convert_element_type_p or all(
+    if prim.name == "convert_element_type" or all(
         isinstance(v, Rows) or np.ndim(v) in (0, len(eqn.outvars[0].aval.shape)) for v in ins
     ):
         out_avals = [v.aval for v in eqn.outvars]
@@ -324,6 +328,6 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
 
 
 def _eval_eqn_reduce(prim, x, axes, params):
-    if prim in (lax.reduce_and_p, lax.reduce_or_p) and _is_tracer(x):
+    if prim.name in _BOOL_REDUCE and _is_tracer(x):
         return _reduce_bool(prim, x, axes)
     return _bind(prim, [x], {**params, "axes": axes})

@@ -390,10 +390,12 @@ def _bounds(cfg: StepConfig, params: StepParams, dtype):
     if all(cfg.bounded):
         return bounds
     # each row's law's flag, by element-wise selection (no gather: the Pallas kernel lowers none)
+    law = params.law
+    assert law is not None  # several laws
     counts = functools.reduce(
-        lambda acc, i: jnp.where(params.law == i, cfg.bounded[i], acc),
+        lambda acc, i: jnp.where(law == i, cfg.bounded[i], acc),
         range(1, len(cfg.bounded)),
-        jnp.full(params.law.shape, cfg.bounded[0]),
+        jnp.full(law.shape, cfg.bounded[0]),
     )
     return tuple(jnp.where(counts, b, jnp.inf) for b in bounds)
 
