@@ -76,7 +76,9 @@ def round_even(x):
     return jnp.where(r == 0, x * 0.0, r).astype(dtype)
 
 
-_TRACER = jax.core.Tracer
+_TRACER: Any = getattr(jax.core, "Tracer", None)
+if _TRACER is None:  # pragma: no cover - should jax.core stop exporting it
+    from jax._src.core import Tracer as _TRACER
 
 
 def _is_tracer(x) -> bool:
