@@ -129,6 +129,7 @@ def bench(
             block=kernel.block,
             num_warps=kernel.num_warps,
             interpret=kernel.interpret,
+            reload_inputs=kernel.reload_inputs,
         )
     return row, {k: np.asarray(v) for k, v in out.metrics.items()}
 
@@ -278,6 +279,14 @@ def main(argv=None):
         "--interpret", action="store_true", help="run pallas in interpret mode (CPU; tests)"
     )
     p.add_argument(
+        "--reload-inputs",
+        nargs="+",
+        type=int,
+        default=[0],
+        choices=[0, 1],
+        help="pallas: 1 reads the read-only inputs in every step (fewer registers); 0 holds them",
+    )
+    p.add_argument(
         "--loops",
         nargs="+",
         default=["default"],
@@ -321,8 +330,13 @@ def main(argv=None):
         if jax.default_backend() == "cpu" and not args.interpret:
             print("pallas skipped: the kernel needs a GPU (or --interpret, slow)", flush=True)
             continue
-        for K, blk, nw in itertools.product(args.steps_per_kernel, args.block, args.num_warps):
-            kernels.append(Pallas(steps=K, block=blk, num_warps=nw, interpret=args.interpret))
+        for K, blk, nw, reload in itertools.product(
+            args.steps_per_kernel, args.block, args.num_warps, args.reload_inputs
+        ):
+            kernels.append(
+                Pallas(steps=K, block=blk, num_warps=nw, interpret=args.interpret,
+                       reload_inputs=bool(reload))
+            )  # fmt: skip
     rows, checks = [], []
     for backend in args.backends:
         batch = args.batch if backend == "dq" else args.mjx_batch
@@ -348,7 +362,10 @@ def main(argv=None):
                         })  # fmt: skip
                     extra = ""
                     if not isinstance(kernel, str):
-                        extra = f" K={kernel.steps} block={kernel.block} warps={kernel.num_warps}"
+                        extra = (
+                            f" K={kernel.steps} block={kernel.block} warps={kernel.num_warps}"
+                            f" reload={int(kernel.reload_inputs)}"
+                        )
                     print(
                         f"{backend:4s} {loop:7s} {controller:13s} B={batch:8d} steps={steps:5d} "
                         f"unroll={unroll} {_kernel_name(kernel)}{extra} "

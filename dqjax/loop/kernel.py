@@ -55,6 +55,10 @@ class Pallas(NamedTuple):
         num_warps: Triton warps per program (``None``: Pallas's default, 4).
         num_stages: Triton pipeline stages (``None``: Pallas's default).
         interpret: run in Pallas's interpret mode (CPU; tests).
+        reload_inputs: read the read-only per-trial inputs (references, goal, per-trial
+            gains) from memory in every step instead of holding them in registers across the
+            steps (≈ 30 fewer live values per trial, ≈ 30 cached loads per step: a remedy for
+            register spills).
     """
 
     steps: int = 50
@@ -62,6 +66,7 @@ class Pallas(NamedTuple):
     num_warps: int | None = None
     num_stages: int | None = None
     interpret: bool = False
+    reload_inputs: bool = False
 
 
 def as_kernel(kernel, steps_per_kernel=None) -> Pallas | None:
@@ -275,12 +280,18 @@ def kernel_scan(
         par_refs = ins[n_dyn + n_fixed : n_dyn + n_fixed + n_par]
         k0 = ins[-2][0]
         count = ins[-1][0]
-        fixed_vals = as_tree_vals([x[...] for x in fixed_refs], fixed_layout)
-        par_vals = [x[0] if s else x[...] for x, s in zip(par_refs, p_scalar, strict=True)]
+
+        def inputs():
+            fixed = as_tree_vals([x[...] for x in fixed_refs], fixed_layout)
+            par = [x[0] if s else x[...] for x, s in zip(par_refs, p_scalar, strict=True)]
+            return fixed, par
+
+        held = None if opts.reload_inputs else inputs()  # loaded once, kept across the steps
         jaxpr, consts = traced()
 
         def body(i, c):
             flat, rec = c
+            fixed_vals, par_vals = inputs() if held is None else held
             dyn_vals = as_tree_vals(flat, dyn_layout)
             args = [*dyn_vals, *fixed_vals, *par_vals, k0 + i]
             res = R.eval_rows(jaxpr, consts, args, n)
