@@ -374,7 +374,9 @@ def main(argv=None):
                         flush=True,
                     )
     for c in checks:
-        worst = max((m.get("max_rel_to_scale", 0.0), k) for k, m in c["metrics"].items())
+        floats = {k: m["max_rel_to_scale"] for k, m in c["metrics"].items() if "max_abs" in m}
+        worst_key = max(floats, key=floats.__getitem__)
+        worst = (floats[worst_key], worst_key if floats[worst_key] else "all equal")
         counts = {
             k: m["differing_trials"] for k, m in c["metrics"].items() if m.get("differing_trials")
         }

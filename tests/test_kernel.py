@@ -75,6 +75,24 @@ def test_pallas_kernel_equals_the_xla_path():
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.skipif(jax.default_backend() != "gpu", reason="the compiled kernel needs a GPU")
+def test_pallas_kernel_on_the_gpu_equals_the_xla_path():
+    """On a GPU: the compiled Triton kernel against the XLA path, same trials. Two differently
+    compiled float32 programs (FMA contraction, operation order): float metrics to 1e-3 of their
+    scale, counts and flags the same on all but a few trials (a threshold met by a rounding)."""
+    ref_metrics, ref_rec = _rollout("xla")
+    metrics, rec = _rollout(Pallas(steps=K, block=128))
+    for name, expected in ref_metrics.items():
+        got, expected = np.asarray(metrics[name]), np.asarray(expected)
+        if expected.dtype == bool or np.issubdtype(expected.dtype, np.integer):
+            assert np.mean(got != expected) <= 0.02, name
+        else:
+            scale = max(float(np.max(np.abs(expected))), 1e-6)
+            assert float(np.max(np.abs(got - expected))) <= 1e-3 * scale, name
+    for got, expected in zip(rec, ref_rec, strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-3, atol=1e-4)
+
+
 def test_pallas_kernel_lowers_to_triton():
     """The GPU program lowers without a GPU: one Triton kernel, every step's primitive lowered
     (``lax.round`` and the joint-axis reductions replaced by element-wise forms), Triton's
@@ -118,8 +136,9 @@ def test_pallas_kernel_errors():
     def run(**kw):
         return dqjax.rollout(CHAIN, "proportional", None, q0, goal, steps=10, **kw)
 
-    with pytest.raises(InputError, match="GPU"):  # CPU without interpret
-        run(kernel="pallas", steps_per_kernel=5)
+    if jax.default_backend() == "cpu":
+        with pytest.raises(InputError, match="GPU"):  # CPU without interpret
+            run(kernel="pallas", steps_per_kernel=5)
     with pytest.raises(InputError, match="backend='dq'"):
         run(kernel=Pallas(interpret=True), backend="mjx")
     with pytest.raises(InputError, match="multiple of steps_per_kernel"):
