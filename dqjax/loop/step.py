@@ -389,7 +389,14 @@ def _bounds(cfg: StepConfig, params: StepParams, dtype):
     )
     if all(cfg.bounded):
         return bounds
-    counts = jnp.asarray(np.asarray(cfg.bounded))[params.law]
+    # each row's law's flag, by element-wise selection (no gather: the Pallas kernel lowers none)
+    law = params.law
+    assert law is not None  # several laws
+    counts = functools.reduce(
+        lambda acc, i: jnp.where(law == i, cfg.bounded[i], acc),
+        range(1, len(cfg.bounded)),
+        jnp.full(law.shape, cfg.bounded[0]),
+    )
     return tuple(jnp.where(counts, b, jnp.inf) for b in bounds)
 
 
