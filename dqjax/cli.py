@@ -125,6 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help=f"panda plant: first-order lag after the rate limiter [s] ({d.panda_tau:g})",
     )
+    a(
+        "--kv",
+        type=float,
+        metavar="NMS",
+        help=f"mjx plant: joint-velocity servo gain K_v [N m s/rad] ({d.kv:g})",
+    )
     a("--trials", type=int, metavar="N", help=f"number of random trials ({d.trials})")
     a("--goal", choices=_config.GOALS, help=f"goal sampler ({d.goal})")
     a("--angle-range", metavar="MIN,MAX", help=f"screw angle range [rad] ({d.angle_range})")
@@ -303,6 +309,7 @@ def _sweep_config(args) -> _config.SweepConfig:
         "lambda2_max": args.lambda2_max,
         "rate_limit": args.rate_limit,
         "panda_tau": args.panda_tau,
+        "kv": args.kv,
         "device": args.device,
         "chunk_size": args.chunk_size,
         "workers": args.workers,

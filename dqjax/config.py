@@ -90,12 +90,15 @@ class SweepConfig:
             receives the whole gains dict and uses the entries it knows; a gain not in the grid
             takes the controller's default (``Controller.default_gains``).
         plant: ``"panda"`` (default: libfranka's joint rate limits and the joint limits,
-            ``dqjax.plants.panda``), ``"ideal"`` (q ← q + dt q̇) or ``"lag"`` (first-order
-            joint-velocity lag).
+            ``dqjax.plants.panda``), ``"ideal"`` (q ← q + dt q̇), ``"lag"`` (first-order
+            joint-velocity lag) or ``"mjx"`` (rigid-body dynamics stepped with MuJoCo MJX behind
+            a joint-velocity servo, ``dqjax.mjx_plant``).
         tau: time constant of the lag plant [s].
         rate_limit: the ``"panda"`` plant's limiter, ``"scale"`` (direction kept) or ``"clip"``
             (per joint, as libfranka).
         panda_tau: a first-order lag [s] after the ``"panda"`` plant's limiter (0: none).
+        kv: the ``"mjx"`` plant's joint-velocity servo gain K_v [N·m·s/rad]
+            (``dqjax.mjx_plant.DEFAULT_KV``).
         trials: number of random trials (start pose + goal); each runs with every controller
             and every gain setting.
         goal: goal sampler, ``"screw"`` (a random screw displacement of the start pose) or
@@ -142,6 +145,7 @@ class SweepConfig:
     tau: float = 0.02
     rate_limit: str = "scale"
     panda_tau: float = 0.0
+    kv: float = 100.0  # dqjax.mjx_plant.DEFAULT_KV (a test checks they agree)
     trials: int = 2000
     goal: str = "screw"
     angle_range: tuple[float, float] = (0.1, 1.5)
@@ -387,6 +391,7 @@ def validate(cfg: SweepConfig) -> None:
         "rot_tol",
         "axis_offset",
         "panda_tau",
+        "kv",
         "epsilon",
         "lambda2_max",
     ):
@@ -404,6 +409,7 @@ def validate(cfg: SweepConfig) -> None:
         ("damping", cfg.damping >= 0, "a non-negative damping z"),
         ("rate_limit", cfg.rate_limit in RATE_LIMITS, f"one of {', '.join(RATE_LIMITS)}"),
         ("panda_tau", 0 <= cfg.panda_tau <= TIME_RANGE[1], "a lag >= 0 [s] (0: none)"),
+        ("kv", cfg.kv > 0, "a positive servo gain K_v [N·m·s/rad]"),
         ("solve_frame", cfg.solve_frame in SOLVE_FRAMES, f"one of {', '.join(SOLVE_FRAMES)}"),
         (
             "damping_scheme",

@@ -79,6 +79,7 @@ __all__ = [
     "ideal",
     "first_order_lag",
     "panda",
+    "mjx",
     "PandaState",
     "rate_limit",
     "RATE_LIMIT_MODES",
@@ -127,6 +128,10 @@ class Plant:
     default_params: tuple[tuple[str, float], ...] = ()
     options: tuple[tuple[str, Any], ...] = ()
     chain: Any = None  # the Chain whose limits the plant uses (compared by identity)
+    # per-trial metrics the plant adds to a rollout from its final state (``"mjx"``: peak
+    # torques), ``metrics(state, joint_axis=0) -> {name: (B,)}``, named by ``metric_names``
+    metrics: Callable[..., dict[str, Array]] | None = dataclasses.field(default=None, compare=False)
+    metric_names: tuple[str, ...] = ()
 
     @property
     def params(self) -> dict[str, float]:
@@ -591,14 +596,23 @@ def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
     )
 
 
+def mjx(chain=None, **options) -> Plant:
+    """The Panda's rigid-body dynamics stepped with MuJoCo MJX behind a joint-velocity servo with
+    gravity compensation (:func:`dqjax.mjx_plant.mjx_plant`, imported on first use)."""
+    from dqjax.mjx_plant import mjx_plant  # noqa: PLC0415
+
+    return mjx_plant(chain, **options)
+
+
 PLANTS: Mapping[str, Callable[..., Plant]] = MappingProxyType(
-    {"ideal": ideal, "lag": first_order_lag, "panda": panda}
+    {"ideal": ideal, "lag": first_order_lag, "panda": panda, "mjx": mjx}
 )
 """Plant constructors by name."""
 
 
 def get_plant(name: str | Plant, chain=None, **options) -> Plant:
-    """Build the plant called ``name`` (``"ideal"``, ``"lag"``, ``"panda"``) for ``chain``.
+    """Build the plant called ``name`` (``"ideal"``, ``"lag"``, ``"panda"``, ``"mjx"``) for
+    ``chain``.
 
     A :class:`Plant` is returned unchanged (``options`` must then be empty).
 

@@ -665,11 +665,14 @@ def build_context(cfg: SweepConfig) -> SweepContext:
 
 
 def plant_options_of(cfg: SweepConfig) -> dict | None:
-    """The plant options of a sweep: the lag's ``tau``, or the Panda's ``mode`` and ``tau``."""
+    """The plant options of a sweep: the lag's ``tau``, the Panda's ``mode`` and ``tau``, or the
+    ``"mjx"`` plant's servo gain ``kv``."""
     if cfg.plant == "lag":
         return {"tau": cfg.tau}
     if cfg.plant == "panda":
         return {"mode": cfg.rate_limit, "tau": cfg.panda_tau}
+    if cfg.plant == "mjx":
+        return {"kv": cfg.kv}
     return None
 
 

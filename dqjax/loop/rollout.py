@@ -168,6 +168,8 @@ def _core(chain, gains, q0, goal, scalars, plant_params, law, *, static: _Static
 
         loop, rec = _scan(body, (carry, rec0), N + 1, static)
         out = A.finish(loop.acc)  # the last iteration sampled the final pose at t_N
+        if cfg.plant.metrics is not None:  # a plant's own metrics (the "mjx" plant's torques)
+            out.update(cfg.plant.metrics(loop.state, joint_axis=0))
         for i in range(n):  # where the arm ended (a diverged trial: its last good configuration)
             q_end = loop.state.q[i]
             out[f"final_q_{i + 1}"] = jnp.where(jnp.isfinite(q_end), q_end, 0.0)  # NaN start: 0
@@ -602,7 +604,8 @@ def rollout(
             ``(..., K, 8)`` (it has more axes than ``q0``) visited in order, switching when the
             error-screw norm falls below ``goal_tolerance``; the metrics refer to the last goal.
         plant: plant name for ``dqjax.plants.get_plant`` (``"panda"``, the default: libfranka's
-            rate limits and the joint limits; ``"ideal"``; ``"lag"``) or a ``Plant``.
+            rate limits and the joint limits; ``"ideal"``; ``"lag"``; ``"mjx"``: rigid-body
+            dynamics behind a velocity servo, ``dqjax.mjx_plant``) or a ``Plant``.
         plant_options: options of the plant (e.g. ``{"tau": 0.02}``, ``{"mode": "clip"}``);
             numeric parameters such as ``tau`` are traced (a new value does not recompile), flags
             and modes are static.
@@ -638,7 +641,8 @@ def rollout(
             while it samples the trials).
 
     Returns:
-        A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array.
+        A :class:`Rollout`; ``metrics`` maps each name of ``metric_names`` to a ``(...)`` array,
+        then the plant's own (``Plant.metric_names``: the ``"mjx"`` plant's peak torques).
         ``jax.grad`` (reverse mode) of a floating metric is supported; see the module docstring.
 
     Raises:
@@ -673,7 +677,8 @@ def rollout(
     out, records, _ = _execute(model, prep, devices)
     batch, n, dtype = prep.batch, prep.n, prep.dtype
     # in table order (a compiled function returns its dict sorted by key)
-    out = {k: out[k].reshape(batch) for k in A.metric_names(n, prep.static.cfg.sequence)}
+    names = (*A.metric_names(n, prep.static.cfg.sequence), *prep.static.cfg.plant.metric_names)
+    out = {k: out[k].reshape(batch) for k in names}
     if records is None:
         return Rollout(t=None, q=None, pose=None, error_norm=None, metrics=out)
     q_rec, pose_rec, err_rec = records
