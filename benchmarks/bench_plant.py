@@ -6,6 +6,13 @@ difference to the ideal plant).
 
     python benchmarks/bench_plant.py                                   # ideal, panda scale, clip
     python benchmarks/bench_plant.py --baseline-plants /path/to/old/dqjax/plants.py   # + before
+    python benchmarks/bench_plant.py --plants ideal mjx --batch 4096 --steps 100   # the MJX plant
+    python benchmarks/bench_plant.py --plants ideal panda-scale mjx --batch 65536 --steps 200 \
+        --repeats 5 --out benchmarks/results/plant_mjx_gpu.json          # on a GPU (and larger)
+
+``mjx`` is the rigid-body dynamics plant (``dqjax.mjx_plant``: MJX behind the joint-velocity
+servo); its ``plant − ideal`` column is what MJX and the servo add to the step, ``share`` that
+cost's part of the whole step.
 
 Every rollout uses the paper's solve (``PAPER_SOLVE``), as ``bench_rollout.py --loops paper
 paper-solve`` does, so the difference between two rows is the plant alone. ``--baseline-plants``
@@ -60,6 +67,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--controllers", nargs="+", default=["proportional", "decoupled"])
     ap.add_argument("--baseline-plants", default=None, help="another dqjax/plants.py to compare")
+    ap.add_argument(
+        "--plants",
+        nargs="+",
+        default=["ideal", "panda-scale", "panda-clip"],
+        choices=["ideal", "panda-scale", "panda-clip", "mjx"],
+        help="plants to time (ideal, the reference of the cost columns, is always added)",
+    )
     ap.add_argument("--cpu-devices", type=int, default=None, help="dqjax.parallel.use_cpu_cores")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -72,11 +86,13 @@ def main(argv=None) -> dict:
     from dqjax.plants import get_plant
 
     chain = panda()
-    variants = {
-        "ideal": "ideal",
-        "panda-scale": get_plant("panda", chain, mode="scale"),
-        "panda-clip": get_plant("panda", chain, mode="clip"),
+    known = {
+        "ideal": lambda: "ideal",
+        "panda-scale": lambda: get_plant("panda", chain, mode="scale"),
+        "panda-clip": lambda: get_plant("panda", chain, mode="clip"),
+        "mjx": lambda: get_plant("mjx", chain),
     }
+    variants = {name: known[name]() for name in dict.fromkeys(["ideal", *args.plants])}
     if args.baseline_plants:
         variants["panda-baseline"] = _baseline(args.baseline_plants, chain)
     q0, goal = _trials(chain, args.batch, jnp.float32)
@@ -141,6 +157,8 @@ def main(argv=None) -> dict:
         "repeats": args.repeats,
         "solve": "PAPER_SOLVE",
         "baseline_plants": args.baseline_plants,
+        "plants": list(variants),
+        "devices": [str(d) for d in jax.devices()],
         "results": rows,
     }
     name = f"plant_{jax.default_backend()}"
