@@ -36,6 +36,7 @@ EXPERIMENTS = (
     "theory_checks",
     "panda_limits",
     "baselines",
+    "dynamics",
 )
 
 

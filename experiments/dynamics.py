@@ -113,6 +113,33 @@ def markdown(summary: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def figure(summary: pd.DataFrame, path: Path) -> Path:
+    """Median largest deviation from the own reference against the gain, one line per plant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dqjax.controllers import own_reference
+
+    fig, axes = plt.subplots(1, len(CONTROLLERS), figsize=(5 * len(CONTROLLERS), 3.6))
+    for ax, ctrl in zip(np.atleast_1d(axes), CONTROLLERS, strict=True):
+        rows = summary[summary["controller"] == ctrl].copy()
+        rows["label"] = rows.apply(_plant_label, axis=1)
+        ref = "max_dev_" + own_reference(ctrl)
+        for label, g in rows.groupby("label", sort=False):
+            g = g.sort_values("k_r")
+            ax.plot(g["k_r"], g[ref + "_median"] * 1e3, "o-", label=label)
+        ax.set(xscale="log", yscale="log", xlabel="gain k", title=f"{ctrl} ({ref})")
+        ax.set_ylabel("median max deviation [mm]")
+        ax.grid(True, which="both", alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> dict:
     args = _common.parse_args(NAME, argv, __doc__.splitlines()[0], extra=_extra)
     import jax
@@ -156,6 +183,7 @@ def main(argv=None) -> dict:
     summary = summary[summary["k_r"].notna()]
     table.to_parquet(args.out / "table.parquet")
     summary.to_csv(args.out / "summary.csv", index=False)
+    png = figure(summary, args.out / "deviation_vs_gain.png")
     md = markdown(summary)
     (args.out / "table.md").write_text(md)
     print(md)
@@ -171,6 +199,8 @@ def main(argv=None) -> dict:
         "plants": [p for p, _ in plants],
         "evaluate_seconds": seconds,
         "device": str(jax.devices()[0]),
+        "files": [str(args.out / f) for f in ("table.parquet", "summary.csv", "table.md")]
+        + [str(png)],
     }
     _common.write_json(args.out, "summary.json", info)
     print(f"{n} goals × {len(CONTROLLERS)} laws × {len(ks)} gains × {len(plants)} plants in "
