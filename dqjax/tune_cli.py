@@ -68,8 +68,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
     a(
         "--plant",
         default="panda",
-        choices=("panda", "ideal", "lag"),
-        help="joint plant (panda: libfranka's rate limits and the joint limits)",
+        choices=("panda", "ideal", "lag", "mjx"),
+        help="joint plant (panda: libfranka's rate limits and the joint limits; mjx: rigid-body "
+        "dynamics behind a velocity servo)",
+    )
+    a(
+        "--kv",
+        type=float,
+        default=None,
+        help="mjx plant: joint-velocity servo gain K_v [N m s/rad] (dqjax.mjx_plant.DEFAULT_KV)",
     )
     a(
         "--tau",
@@ -206,6 +213,8 @@ def _run(args) -> int:
         plant_options = {"tau": 0.05 if args.tau is None else args.tau}
     elif args.plant == "panda":
         plant_options = {"mode": args.rate_limit, "tau": 0.0 if args.tau is None else args.tau}
+    elif args.plant == "mjx" and args.kv is not None:
+        plant_options = {"kv": args.kv}
     result = tuning.tune(
         panda(),
         controller,

@@ -166,7 +166,7 @@ def main(argv=None) -> dict:
         chain,
         tr,
         controllers=CONTROLLERS,
-        gains={"k_r": ks, "k_t": ks},
+        gains=[{"k_r": k, "k_t": k} for k in ks],  # k_r = k_t = k (a list: not a grid)
         settings=None,
         plant=plants,
         steps=steps,
