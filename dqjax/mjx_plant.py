@@ -382,7 +382,10 @@ def mjx_plant(
         flat = [x.reshape(size, n) for x in (q, q_dot, u)]
         kv_ = jnp.broadcast_to(jnp.asarray(params["kv"], dtype), batch).reshape(size)
         h = jnp.broadcast_to(jnp.asarray(dt, dtype) / substeps, batch).reshape(size)
-        outs = jax.vmap(lambda *a: physics(mx, d0, *a))(*flat, kv_, h)
+        # full float32 products on GPUs too (their default, TF32, would cost the dynamics the
+        # accuracy math.md §9 asks of the kinematics)
+        with jax.default_matmul_precision("highest"):
+            outs = jax.vmap(lambda *a: physics(mx, d0, *a))(*flat, kv_, h)
         q_new, q_dot_new, peak, n_sat, hit = (back(x.reshape(*batch, n)) for x in outs)
         v_max = _per_joint(chain.velocity_limit, dtype, joint_axis, q_dot_cmd.ndim)
         new = MjxState(
