@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One device call of the 2026-12-18 session: the fused kernel against the XLA path, the MJX plant,
-# the before/after of the hot loop (issue 11) and the paper-scale sweep, in that order of priority
+# One device call of the 2026-12-18 session: the before/after of the hot loop (issue 11), the MJX
+# plant, the fused kernel against the XLA path and the paper-scale sweep, in that order of priority
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
 set -u
@@ -13,14 +13,16 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 date -u
 run() { local t=$1; shift; echo "== [$(date -u +%T)] $*"; timeout "$t" python3 "$@" 2>&1 | grep -v "^W0\|^I0" | tail -25 || true; }
-PARTS=${PARTS:-kernel mjx before sweep}
+PARTS=${PARTS:-before mjx kernel sweep}
 has() { [[ " $PARTS " == *" $1 "* ]]; }
-has kernel && run 230 benchmarks/bench_rollout.py --batch 1048576 --steps 200 --backends dq \
-  --controllers proportional decoupled --kernels xla pallas --steps-per-kernel 50 --block 128 \
-  --repeats 3 --loops default --out "$OUT/rollout_kernel_gpu.json"
+has before && PARTS=gpu LIMIT=100 OUT="$OUT" bash benchmarks/before_after.sh 2>&1 | grep -v "^W0\|^I0" | grep -i "==\|trial-steps\|!!" | tail -30
 has mjx && run 120 benchmarks/bench_plant.py --plants ideal panda-scale mjx --batch 65536 \
   --steps 200 --repeats 3 --out "$OUT/plant_mjx_gpu.json"
-has before && PARTS=gpu LIMIT=100 OUT="$OUT" bash benchmarks/before_after.sh 2>&1 | grep -v "^W0\|^I0" | grep -i "==\|trial-steps\|!!" | tail -30
+has kernel && for c in proportional decoupled; do
+  run 200 benchmarks/bench_rollout.py --batch 1048576 --steps 200 --backends dq --controllers $c \
+    --kernels xla pallas --steps-per-kernel 67 --no-compile-time --processes 0 --repeats 5 \
+    --loops default --out "$OUT/rollout_kernel_gpu_$c.json"
+done
 has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
   --out "$OUT/sweep_paper_gpu.json"
 has roofline && run 120 benchmarks/roofline.py --out "$OUT/roofline_gpu.json"
