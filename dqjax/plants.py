@@ -51,8 +51,13 @@ the direction of the joint motion) and joint-limit clamping (``q`` clipped into
   ``"clip"`` limits each joint on its own, as ``limitRate`` (a joint at its limit stops there,
   the others go on).
 
+- ``mjx``: the Panda's rigid-body dynamics (the MJCF's published inertias, armature, damping,
+  torque limits) stepped with MuJoCo MJX behind a joint-velocity servo with bias compensation,
+  ``τ = qfrc_bias + K_v (q̇_cmd − q̇)`` clipped at the torque limits (:mod:`dqjax.mjx_plant`,
+  imported on first use; ``docs/plants.md``).
+
 Parameters (``params``, a dict pytree so ``jax.grad`` reaches them): ``{}`` for ``ideal``,
-``{"tau": τ}`` for ``first_order_lag`` and ``panda``.
+``{"tau": τ}`` for ``first_order_lag`` and ``panda``, ``{"kv": K_v}`` for ``mjx``.
 """
 
 from __future__ import annotations
