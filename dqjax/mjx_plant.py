@@ -182,10 +182,10 @@ class _Model:
 def _device(holder: _Model, dtype_name: str):
     # Built eagerly even inside a trace (a cached traced value would leak into the next
     # compilation as an escaped tracer), as dqjax.kinematics.mjx_backend does.
-    from dqjax.kinematics.mjx_backend import _put  # noqa: PLC0415
+    from dqjax.kinematics.mjx_backend import put_model  # noqa: PLC0415
 
     with jax.ensure_compile_time_eval():
-        return _put(holder.obj, jnp.dtype(dtype_name))
+        return put_model(holder.obj, jnp.dtype(dtype_name))
 
 
 def _cast(d, dtype):
@@ -262,13 +262,13 @@ def _position_stage(m, d, tree):
 
 
 def _mjx():
-    from dqjax.kinematics.mjx_backend import _mjx as load  # noqa: PLC0415
+    from dqjax.kinematics.mjx_backend import import_mjx as load  # noqa: PLC0415
 
     return load()
 
 
 def _init(chain, q0, *, joint_axis: int = -1) -> MjxState:
-    from dqjax.plants import _init as init_q  # noqa: PLC0415
+    from dqjax.plants import init_state as init_q  # noqa: PLC0415
 
     base = init_q(chain, q0, joint_axis=joint_axis)
     zeros = jnp.zeros_like(base.q)
@@ -304,7 +304,7 @@ def mjx_plant(
         flags ``velocity_saturated`` (``|q̇_cmd| > velocity_limit``; the command is not clipped),
         ``limit_hit`` (a joint stopped at its position limit) and ``torque_saturated``.
     """
-    from dqjax.plants import DEFAULT_DT, Plant, _command, _per_joint  # noqa: PLC0415
+    from dqjax.plants import DEFAULT_DT, Plant, check_command, per_joint  # noqa: PLC0415
 
     if chain is None:
         from dqjax.kinematics import panda as panda_chain  # noqa: PLC0415
@@ -365,7 +365,7 @@ def mjx_plant(
 
     def step(params, state: MjxState, q_dot_cmd, dt=DEFAULT_DT, *, joint_axis: int = -1):
         params = defaults if params is None else {**defaults, **params}
-        q_dot_cmd, _ = _command(state, q_dot_cmd, dt, joint_axis)
+        q_dot_cmd, _ = check_command(state, q_dot_cmd, dt, joint_axis)
         dtype = q_dot_cmd.dtype
         mx, d0 = _device(holder, jnp.dtype(dtype).name)
 
@@ -387,7 +387,7 @@ def mjx_plant(
         with jax.default_matmul_precision("highest"):
             outs = jax.vmap(lambda *a: physics(mx, d0, *a))(*flat, kv_, h)
         q_new, q_dot_new, peak, n_sat, hit = (back(x.reshape(*batch, n)) for x in outs)
-        v_max = _per_joint(chain.velocity_limit, dtype, joint_axis, q_dot_cmd.ndim)
+        v_max = per_joint(chain.velocity_limit, dtype, joint_axis, q_dot_cmd.ndim)
         new = MjxState(
             q=q_new,
             q_dot=q_dot_new,

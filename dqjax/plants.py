@@ -160,7 +160,7 @@ def _check_options(chain, saturate_velocity, clamp_limits, saturation):
                 )
 
 
-def _init(chain, q0, *, joint_axis: int = -1) -> PlantState:
+def init_state(chain, q0, *, joint_axis: int = -1) -> PlantState:
     q0 = as_float(q0, "q0")
     if chain is not None:
         if joint_axis == 0:
@@ -175,7 +175,7 @@ def _init(chain, q0, *, joint_axis: int = -1) -> PlantState:
     return PlantState(q=q0, q_dot=jnp.zeros_like(q0))
 
 
-def _per_joint(values, dtype, axis: int, ndim: int) -> Array:
+def per_joint(values, dtype, axis: int, ndim: int) -> Array:
     """A per-joint vector ``(n,)`` shaped to broadcast along ``axis`` of an ``ndim`` array."""
     v = jnp.asarray(values, dtype)
     if axis in (-1, ndim - 1):
@@ -187,7 +187,7 @@ def _saturate(chain, q_dot_cmd, enabled: bool, mode: str, axis: int = -1):
     """Return the (possibly saturated) command and the ``velocity_saturated`` flags."""
     if chain is None:
         return q_dot_cmd, jnp.zeros(q_dot_cmd.shape, bool)
-    v_max = _per_joint(chain.velocity_limit, q_dot_cmd.dtype, axis, q_dot_cmd.ndim)
+    v_max = per_joint(chain.velocity_limit, q_dot_cmd.dtype, axis, q_dot_cmd.ndim)
     flags = jnp.abs(q_dot_cmd) > v_max
     if not enabled:
         return q_dot_cmd, flags
@@ -202,15 +202,15 @@ def _limits(chain, q_new, q_dot_new, enabled: bool, axis: int = -1):
     """Clamp ``q_new`` into the limits (if enabled); return ``(q, q_dot, limit_hit)``."""
     if chain is None:
         return q_new, q_dot_new, jnp.zeros(q_new.shape, bool)
-    lo = _per_joint(chain.lower, q_new.dtype, axis, q_new.ndim)
-    hi = _per_joint(chain.upper, q_new.dtype, axis, q_new.ndim)
+    lo = per_joint(chain.lower, q_new.dtype, axis, q_new.ndim)
+    hi = per_joint(chain.upper, q_new.dtype, axis, q_new.ndim)
     hit = (q_new < lo) | (q_new > hi)
     if not enabled:
         return q_new, q_dot_new, hit
     return clip_to_limits(chain, q_new, axis=axis), jnp.where(hit, 0.0, q_dot_new), hit
 
 
-def _command(state: Any, q_dot_cmd, dt, axis: int = -1):
+def check_command(state: Any, q_dot_cmd, dt, axis: int = -1):
     q_dot_cmd = as_float(q_dot_cmd, "q_dot_cmd")
     if axis not in (0, -1):
         raise InputError(f"joint_axis must be -1 (joints last) or 0 (joints first), got {axis}")
@@ -247,14 +247,14 @@ def ideal(
     _check_options(chain, saturate_velocity, clamp_limits, saturation)
 
     def step(params, state: PlantState, q_dot_cmd, dt=DEFAULT_DT, *, joint_axis: int = -1):
-        q_dot_cmd, dt = _command(state, q_dot_cmd, dt, joint_axis)
+        q_dot_cmd, dt = check_command(state, q_dot_cmd, dt, joint_axis)
         q_dot, sat = _saturate(chain, q_dot_cmd, saturate_velocity, saturation, joint_axis)
         q, q_dot, hit = _limits(chain, state.q + dt * q_dot, q_dot, clamp_limits, joint_axis)
         return PlantState(q=q, q_dot=q_dot), {"velocity_saturated": sat, "limit_hit": hit}
 
     return Plant(
         name="ideal",
-        init=functools.partial(_init, chain),
+        init=functools.partial(init_state, chain),
         step=step,
         chain=chain,
         options=(
@@ -307,7 +307,7 @@ def first_order_lag(
 
     def step(params, state: PlantState, q_dot_cmd, dt=DEFAULT_DT, *, joint_axis: int = -1):
         params = defaults if params is None else {**defaults, **params}
-        q_dot_cmd, dt = _command(state, q_dot_cmd, dt, joint_axis)
+        q_dot_cmd, dt = check_command(state, q_dot_cmd, dt, joint_axis)
         u, sat = _saturate(chain, q_dot_cmd, saturate_velocity, saturation, joint_axis)
         tau_ = _batch_param(params["tau"], u.dtype, joint_axis)
         alpha, beta = lag_coefficients(tau_, dt)
@@ -318,7 +318,7 @@ def first_order_lag(
 
     return Plant(
         name="lag",
-        init=functools.partial(_init, chain),
+        init=functools.partial(init_state, chain),
         step=step,
         chain=chain,
         default_params=tuple(defaults.items()),
@@ -504,7 +504,7 @@ def rate_limit(
 
 
 def _init_panda(chain, q0, *, joint_axis: int = -1) -> PandaState:
-    base = _init(chain, q0, joint_axis=joint_axis)
+    base = init_state(chain, q0, joint_axis=joint_axis)
     zeros = jnp.zeros_like(base.q)
     return PandaState(q=base.q, q_dot=zeros, v_cmd=zeros, a_cmd=zeros)
 
@@ -547,11 +547,11 @@ def panda(chain=None, *, mode: str = "scale", tau: float = 0.0) -> Plant:
 
     def step(params, state: PandaState, q_dot_cmd, dt=DEFAULT_DT, *, joint_axis: int = -1):
         params = defaults if params is None else {**defaults, **params}
-        q_dot_cmd, dt = _command(state, q_dot_cmd, dt, joint_axis)
+        q_dot_cmd, dt = check_command(state, q_dot_cmd, dt, joint_axis)
         dtype, ndim = q_dot_cmd.dtype, q_dot_cmd.ndim
 
         def lim(values):
-            return _per_joint(values, dtype, joint_axis, ndim)
+            return per_joint(values, dtype, joint_axis, ndim)
 
         v_max, a_max, j_max = (
             lim(chain.velocity_limit),

@@ -124,7 +124,11 @@ def test_grad_of_the_public_rollout_matches_finite_differences_and_is_finite_at_
 
     x = (jnp.float64(1.5), jnp.float64(2.5), jnp.float64(0.03))
     grads = jax.grad(loss, argnums=(0, 1, 2))(*x)
-    h = 1e-6
+    # h = 1e-4: the loss carries rounding noise of ~1e-12 (the pure-translation trial's screw
+    # deviation is a square root near 0), which h = 1e-6 amplified to 2e-5 of the gradient on
+    # some CPUs (AMD EPYC: the central difference moved by 4e-7 between h = 1e-6 and 1e-7, while
+    # h = 1e-4 and 1e-5 agree with the gradient to 1e-7); the truncation error at 1e-4 is ~1e-8
+    h = 1e-4
     for i, g in enumerate(grads):
         up = list(x)
         dn = list(x)

@@ -25,7 +25,7 @@ from dqjax import quat
 __all__ = ["kinematics"]
 
 
-def _mjx():
+def import_mjx():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from mujoco import mjx
@@ -45,11 +45,11 @@ def _build(mj, dtype_name: str):
     # eagerly even when first called inside a trace (jit): a cached traced value would leak into
     # the next compilation (another batch shape) as an escaped tracer.
     with jax.ensure_compile_time_eval():
-        return _put(mj.obj, jnp.dtype(dtype_name))
+        return put_model(mj.obj, jnp.dtype(dtype_name))
 
 
-def _put(mj_model, dtype):
-    mjx = _mjx()
+def put_model(mj_model, dtype):
+    mjx = import_mjx()
     mx = mjx.put_model(mj_model, impl="jax")
 
     def cast(x):
@@ -67,7 +67,7 @@ def kinematics(chain, q: Array) -> tuple[Array, Array, Array]:
 
     The pose has ``r_w ≥ 0`` (it may differ in sign from the ``"dq"`` backend's: same pose).
     """
-    mjx = _mjx()
+    mjx = import_mjx()
     dtype = q.dtype
     mx, d0 = _device_model(chain, dtype)
     site_id, body_id = chain.site_id, chain.body_id
