@@ -691,8 +691,9 @@ def evaluate(
     )
     if pool is None:
         run_kwargs["devices"] = devices
+    groups = _plant_groups(model, plants_)
     with pool if pool is not None else contextlib.nullcontext():  # stops the workers
-        for plant_obj, members, numbers in _plant_groups(model, plants_):
+        for plant_obj, members, numbers in groups:
             keys = [(j, i) for j in members for i in range(len(pairs))]
             rows = [
                 _Setting(
@@ -746,7 +747,9 @@ def evaluate(
             cols.update(metrics_of[j, i])
             frames.append(pd.DataFrame(cols))
     table = _per_bulge(pd.concat(frames, ignore_index=True))
-    table = _nan_free(failure_causes(model, table, int(chunk_size) if pad else None))
+    # a plant's own metrics (the "mjx" plant's torques) stay NaN in other plants' rows
+    own = {name for plant_obj, _, _ in groups for name in plant_obj.metric_names}  # fmt: skip
+    table = _nan_free(failure_causes(model, table, int(chunk_size) if pad else None), own)
     return Results(table=table, summary=summarize(table, by=by) if summary else None)
 
 
@@ -776,12 +779,13 @@ def _missing_like(v):
     return 0.0
 
 
-def _nan_free(table: pd.DataFrame) -> pd.DataFrame:
+def _nan_free(table: pd.DataFrame, plant_metrics=frozenset()) -> pd.DataFrame:
     """Non-finite metric and descriptor values (only a trial with a non-finite start or goal,
     flagged ``diverged``/invalid, has them) written as 0; the gain columns keep their NaN (gain
-    not read by the row's controller), ``pitch`` its NaN (a pure translation)."""
+    not read by the row's controller), ``pitch`` its NaN (a pure translation), and a plant's own
+    metrics (``plant_metrics``) theirs in the rows of plants that have none (not "zero torque")."""
     for col in table.columns:
-        if col in GAIN_COLUMNS or col == "pitch":
+        if col in GAIN_COLUMNS or col == "pitch" or col in plant_metrics:
             continue
         if pd.api.types.is_float_dtype(table[col]):
             values = table[col].to_numpy()

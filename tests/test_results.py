@@ -340,3 +340,20 @@ def test_each_failure_cause_is_produced_by_a_constructed_trial(chain):
     assert (s["n_unreachable"], s["n_diverged"], s["n_joint_limit"]) == (1, 1, 1)
     assert (s["n_singular"], s["n_timeout"], s["n_converged"]) == (1, 1, 1)
     assert s["success_rate"] == pytest.approx(1 / 6)
+
+
+def test_a_plants_own_metrics_stay_nan_in_other_plants_rows():
+    """A mixed table (e.g. "ideal" and "mjx" rows): the "mjx" plant's torques are NaN in the
+    ideal rows (not "zero torque"), while a non-finite ordinary metric is still written as 0."""
+    table = pd.DataFrame(
+        {
+            "plant": ["ideal", "mjx"],
+            "peak_torque_1": [np.nan, 12.5],
+            "max_dev_screw": [np.nan, 1e-3],
+            "k_r": [np.nan, 1.0],
+        }
+    )
+    out = results._nan_free(table.copy(), {"peak_torque_1"})
+    assert np.isnan(out["peak_torque_1"][0]) and out["peak_torque_1"][1] == 12.5
+    assert out["max_dev_screw"][0] == 0.0
+    assert np.isnan(out["k_r"][0])
