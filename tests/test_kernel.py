@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax._src.lax.lax import unstack_p  # the primitive itself: JAX 0.10 never binds it
 
 import dqjax
 from dqjax.errors import InputError
@@ -172,14 +173,17 @@ def test_round_even_is_lax_round():
 
 
 def test_eval_rows_is_the_function_on_rows():
-    """Joint-axis operations (reductions, broadcasts, rows, stacking) evaluated on rows."""
+    """Joint-axis operations (reductions, broadcasts, rows, stacking, unstacking along either
+    axis) evaluated on rows."""
     n = 3
 
     def f(q, x):
         v = jnp.asarray([0.5, 1.0, 2.0], q.dtype).reshape(-1, 1)
         y = jnp.where(q > 0, q * v, -q) + x
         s = jnp.max(jnp.abs(y), axis=0, keepdims=True)
-        return jnp.stack([y[i] / s[0] for i in range(n)]), jnp.all(y > -1, axis=0), jnp.sum(y, 0)
+        a, b, c = unstack_p.bind(y, axis=0)  # what JAX >= 0.11 binds for a, b, c = y
+        z = jnp.stack([a / s[0], b / s[0], c / s[0]]) + jnp.stack(unstack_p.bind(y, axis=1), 1)
+        return z, jnp.all(y > -1, axis=0), jnp.sum(y, 0)
 
     q = jax.random.normal(jax.random.PRNGKey(0), (n, 16), jnp.float32)
     x = jnp.linspace(-1, 1, 16, dtype=jnp.float32)

@@ -284,6 +284,17 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
             r = x.rows[start[0]]
             return [lax.expand_dims(r, (0,)) if _is_tracer(r) else np.asarray(r)[None]]
         raise NotImplementedError(f"slice of joint rows {params}")
+    if prim.name == "unstack" and isinstance(x, Rows):
+        # JAX >= 0.11 binds ``unstack`` for tuple unpacking of an array (a, b, c = x)
+        axis = params["axis"]
+        if axis == 0:
+            return list(x.rows)
+        sub_params = {**params, "axis": axis - 1}
+        per_row = [_bind(prim, [r], sub_params) for r in x.rows]
+        return [Rows(r[j] for r in per_row) for j in range(len(eqn.outvars))]
+    if prim.name == "stack" and params["axis"] > 0 and all(isinstance(v, Rows) for v in ins):
+        sub_params = {**params, "axis": params["axis"] - 1}
+        return [Rows(_bind(prim, list(rs), sub_params) for rs in zip(*(v.rows for v in ins)))]
     if prim.name == "squeeze" and isinstance(x, Rows):
         if 0 in params["dimensions"]:
             raise NotImplementedError("squeeze of the joint axis")
