@@ -294,8 +294,8 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
         return [Rows(r[j] for r in per_row) for j in range(len(eqn.outvars))]
     if prim.name == "stack" and params["axis"] > 0 and all(isinstance(v, Rows) for v in ins):
         sub_params = {**params, "axis": params["axis"] - 1}
-        per_row = zip(*(v.rows for v in ins), strict=True)
-        return [Rows(_bind(prim, list(rs), sub_params) for rs in per_row)]
+        row_groups = zip(*(v.rows for v in ins), strict=True)
+        return [Rows(_bind(prim, list(rs), sub_params) for rs in row_groups)]
     if prim.name == "squeeze" and isinstance(x, Rows):
         if 0 in params["dimensions"]:
             raise NotImplementedError("squeeze of the joint axis")
