@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One device call of the 2026-12-18 session: the before/after of the hot loop (issue 11), the MJX
-# plant, the fused kernel against the XLA path and the paper-scale sweep, in that order of priority
+# Device calls of the GPU sessions: the fused kernel's tests, the before/after of the hot loop, the MJX
+# plant, the fused kernel against the XLA path and the sweeps; PARTS picks (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
 set -u
@@ -21,6 +21,8 @@ has kerneltest && (timeout 200 python3 -m pytest -q -p no:cacheprovider tests/te
 has before && PARTS=gpu LIMIT=100 OUT="$OUT" bash benchmarks/before_after.sh 2>&1 | grep -v "^W0\|^I0" | grep -i "==\|trial-steps\|!!" | tail -30
 has mjx && run 120 benchmarks/bench_plant.py --plants ideal panda-scale mjx --batch 65536 \
   --steps 200 --repeats 3 --out "$OUT/plant_mjx_gpu.json"
+has mjxlarge && run 150 benchmarks/bench_plant.py --plants ideal mjx --batch 262144 \
+  --steps 100 --repeats 3 --out "$OUT/plant_mjx_gpu_262144.json"
 has kernel && for c in proportional decoupled; do
   run 200 benchmarks/bench_rollout.py --batch 1048576 --steps 200 --backends dq --controllers $c \
     --kernels xla pallas --steps-per-kernel 67 --no-compile-time --processes 0 --repeats 5 \
@@ -28,5 +30,7 @@ has kernel && for c in proportional decoupled; do
 done
 has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
   --out "$OUT/sweep_paper_gpu.json"
+has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
+  --out "$OUT/sweep_million_gpu.json"
 has roofline && run 120 benchmarks/roofline.py --out "$OUT/roofline_gpu.json"
 date -u
