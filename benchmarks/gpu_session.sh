@@ -32,5 +32,5 @@ has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs c
   --out "$OUT/sweep_paper_gpu.json"
 has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
   --out "$OUT/sweep_million_gpu.json"
-has roofline && run 120 benchmarks/roofline.py --out "$OUT/roofline_gpu.json"
+has roofline && run 150 benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
 date -u

@@ -82,8 +82,11 @@ def count_jaxpr(jaxpr: jcore.Jaxpr) -> Counter:
     return c
 
 
-def _prepare(chain, controller, batch, steps, kernel, record_every=None):
+def _prepare(chain, controller, batch, steps, kernel, record_every=None, loop="default"):
+    from bench_rollout import _loop_kwargs  # noqa: PLC0415  (this folder: the loops' one source)
+
     R = importlib.import_module("dqjax.loop.rollout")
+    kw = {"plant": "panda", "solve": None, **_loop_kwargs(loop)}
     from dqjax import defaults
     from dqjax.kinematics import forward_kinematics, sample_configurations
 
@@ -91,10 +94,10 @@ def _prepare(chain, controller, batch, steps, kernel, record_every=None):
     q0 = sample_configurations(chain, k0, (batch,), 0.3, dtype=jnp.float32)
     goal = forward_kinematics(chain, sample_configurations(chain, k1, (batch,), 0.3))
     return R._prepare(
-        chain, controller, None, q0, goal.astype(jnp.float32), plant="panda", plant_options=None,
-        dt=defaults.DT, steps=steps, record_every=record_every, tolerance=R.TOLERANCE,
-        damping=defaults.DAMPING, backend="dq", goal_tolerance=None, unroll=1, objective=None,
-        fusion_boundaries=True, kernel=kernel,
+        chain, controller, None, q0, goal.astype(jnp.float32), plant=kw["plant"],
+        plant_options=None, dt=defaults.DT, steps=steps, record_every=record_every,
+        tolerance=R.TOLERANCE, damping=defaults.DAMPING, backend="dq", goal_tolerance=None,
+        unroll=1, objective=None, fusion_boundaries=True, kernel=kernel, solve=kw["solve"],
     )  # fmt: skip
 
 
@@ -167,6 +170,12 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=None, help="default: 4096 CPU, 1048576 GPU")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--controllers", nargs="+", default=["proportional", "decoupled"])
+    p.add_argument(
+        "--loops",
+        nargs="+",
+        default=["default"],
+        help="bench_rollout.py's LOOPS (paper: the old loop)",
+    )
     p.add_argument("--steps-per-kernel", type=int, default=50)
     p.add_argument("--block", type=int, default=128)
     p.add_argument("--peak-tflops", type=float, default=60.0, help="float32 peak (H100: ~60)")
@@ -182,9 +191,9 @@ def main(argv=None):
     chain = panda()
     K = args.steps_per_kernel
     rows = []
-    for controller in args.controllers:
+    for loop, controller in ((lp, c) for lp in args.loops for c in args.controllers):
         t0 = time.perf_counter()
-        prep = _prepare(chain, controller, batch, args.steps, "xla")
+        prep = _prepare(chain, controller, batch, args.steps, "xla", loop=loop)
         f, fargs = one_step(chain, prep)
         counts = count_jaxpr(jax.make_jaxpr(f)(*fargs).jaxpr)
         compiled_step = jax.jit(f).lower(*fargs).compile()
@@ -195,6 +204,7 @@ def main(argv=None):
         flops = counts["arith"] / batch
         xla_bytes = float(cost.get("bytes accessed", 0.0)) / batch
         row = {
+            "loop": loop,
             "controller": controller,
             "batch": batch,
             "jaxpr_flops": flops,
@@ -206,7 +216,9 @@ def main(argv=None):
             "xla_kernel_ops": xla_ops,
         }
         # the pallas program: compiled on a GPU, lowered for CUDA (not compiled) elsewhere
-        kprep = _prepare(chain, controller, batch, args.steps, Pallas(steps=K, block=args.block))
+        kprep = _prepare(
+            chain, controller, batch, args.steps, Pallas(steps=K, block=args.block), loop=loop
+        )
         traced = R._core_jit.trace(chain, *kprep.args, static=kprep.static)
         lowered = traced.lower(lowering_platforms=("cuda",))
         call_bytes = pallas_call_bytes(lowered.as_text(), batch)
@@ -227,7 +239,8 @@ def main(argv=None):
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)
         print(
-            f"{controller:13s} flops/trial-step {flops:7.0f} (xla {row['xla_flops']:7.0f}, "
+            f"{loop:8s} {controller:13s} flops/trial-step {flops:7.0f} "
+            f"(xla {row['xla_flops']:7.0f}, "
             f"transc. {row['xla_transcendentals']:4.0f})  bytes xla {xla_bytes:6.0f} "
             f"pallas {row['pallas_bytes']:6.1f}  kernels/step xla {xla_k} pallas "
             f"{row['pallas_kernels_per_step']}  bounds: compute {peak_f / flops:.2e}, xla "
