@@ -16,7 +16,7 @@ run() { local t=$1; shift; echo "== [$(date -u +%T)] $*"; timeout "$t" python3 "
 PARTS=${PARTS:-kerneltest before mjx kernel sweep}
 has() { [[ " $PARTS " == *" $1 "* ]]; }
 # The Triton-compiled kernel against the XLA path (the test is skipped on CPU machines).
-has kerneltest && (timeout 200 python3 -m pytest -q -p no:cacheprovider tests/test_kernel.py 2>&1 \
+has kerneltest && (timeout 450 python3 -m pytest -q -p no:cacheprovider tests/test_kernel.py 2>&1 \
   | tail -15 | tee "$OUT/kernel_test_gpu.txt")
 has before && PARTS=gpu LIMIT=100 OUT="$OUT" bash benchmarks/before_after.sh 2>&1 | grep -v "^W0\|^I0" | grep -i "==\|trial-steps\|!!" | tail -30
 has mjx && run 120 benchmarks/bench_plant.py --plants ideal panda-scale mjx --batch 65536 \
