@@ -29,8 +29,9 @@ def _trials(dtype, n=4, seed=0):
     return q0, forward_kinematics(CHAIN, q_goal)
 
 
-@pytest.mark.parametrize("plant", ["lag", "default"])
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+# Each dtype with each plant: the four combinations compile four pairs of programs of ~15 s each
+# for what two of them check (the plant's code and the dtype's rounding are independent).
+@pytest.mark.parametrize("dtype,plant", [(jnp.float32, "default"), (jnp.float64, "lag")])
 def test_objective_terms_are_the_rollouts_metrics(dtype, plant):
     """Same trials and gains: the objective's terms (the differentiable scan) equal the
     rollout's metrics (the fast scan) to the dtype's rounding; with a lag, and with the defaults
@@ -159,13 +160,56 @@ def test_equal_plants_share_one_compiled_rollout():
 
 def test_fusion_boundaries_change_speed_not_numbers():
     q0, goal = _trials(jnp.float32)
-    # the configuration of test_objective_terms_are_the_rollouts_metrics: one new compilation
-    kw = dict(plant="lag", plant_options={"tau": 0.03}, dt=DT, steps=STEPS)
+    # the float32 configuration of test_objective_terms_are_the_rollouts_metrics (the defaults):
+    # one new compilation
+    kw = dict(dt=DT, steps=STEPS)
     a = dqjax.rollout(CHAIN, "proportional", GAINS, q0, goal, **kw).metrics
     b = dqjax.rollout(CHAIN, "proportional", GAINS, q0, goal, fusion_boundaries=False, **kw).metrics
     for name in ("final_pos_err", "max_dev_line", "joint_travel"):
         # float32 rounding of differently fused programs: ≤ 1 µm on these paths
         np.testing.assert_allclose(a[name], b[name], rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+_DEFAULT_EMITTERS = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, sys.argv[1])
+import test_loop as T
+import dqjax
+q0, goal = T._trials(jnp.float32)
+m = dqjax.rollout(T.CHAIN, "proportional", T.GAINS, q0, goal, dt=T.DT, steps=T.STEPS).metrics
+print(json.dumps({k: np.asarray(m[k]).tolist() for k in sys.argv[2:]}))
+"""
+
+
+def test_default_cpu_emitters_give_the_same_numbers():
+    """The suite compiles with XLA:CPU's older emitters on a CPU machine (tests/conftest.py,
+    for compile time); the library's users get XLA's defaults. One rollout (the defaults, float32)
+    computed both ways gives the same metrics to float32 rounding."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    names = ["final_pos_err", "final_rot_err", "max_dev_screw", "joint_travel", "t_converge"]
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    env["DQJAX_CACHE_DIR"] = "off"  # programs of other flags: not the suite's cache
+    env["JAX_ENABLE_X64"] = "1"
+    here = str(Path(__file__).resolve().parent)
+    res = subprocess.run(
+        [sys.executable, "-c", _DEFAULT_EMITTERS, here, *names],
+        env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    other = json.loads(res.stdout.strip().splitlines()[-1])
+    q0, goal = _trials(jnp.float32)
+    here_metrics = dqjax.rollout(CHAIN, "proportional", GAINS, q0, goal, dt=DT, steps=STEPS).metrics
+    assert np.asarray(here_metrics["joint_travel"]).min() > 1e-3  # the trials move
+    for name in names:
+        np.testing.assert_allclose(
+            np.asarray(here_metrics[name]), other[name], rtol=1e-5, atol=1e-6, err_msg=name
+        )
 
 
 def test_rollout_module_moved_with_a_message():
