@@ -70,7 +70,7 @@ def main(argv=None) -> dict:
     plant, plant_options = "lag", {"tau": 0.05}
     weights = _weights()
     batch = 4 if quick else 128
-    held = 6 if quick else 256
+    held = 4 if quick else 256  # quick: the notebook's held-out size (one program for both)
     iterations = 3 if quick else 60
 
     def sampler(chain, key, n):

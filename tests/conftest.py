@@ -12,16 +12,15 @@ import tempfile
 # On a CPU-only machine (CI) the suite compiles with XLA:CPU's older element-wise emitters
 # (--xla_cpu_use_fusion_emitters=false): a rollout or its gradient compiles in ~2/3 of the time,
 # and compilation is most of the suite's time, while the programs run 2-2.5x slower, which the
-# suite's tiny batches do not feel. The library's users get XLA's default emitters: the tests that
-# start processes with their own XLA_FLAGS (test_cli, test_distributed) run those, and
-# test_loop::test_default_cpu_emitters_give_the_same_numbers compares the two on one rollout.
-_FAST_COMPILE = (
-    ""
-    if importlib.util.find_spec("jax_cuda12_plugin")
-    else (" --xla_cpu_use_fusion_emitters=false")
+# suite's tiny batches do not feel. The library's users get XLA's default emitters: the console
+# scripts of test_cli run with those, and test_loop::test_default_cpu_emitters_give_the_same_numbers
+# compares the two on one rollout.
+FAST_COMPILE_FLAG = (
+    "" if importlib.util.find_spec("jax_cuda12_plugin") else "--xla_cpu_use_fusion_emitters=false"
 )
-CPU_TEST_FLAGS = "--xla_force_host_platform_device_count=1" + _FAST_COMPILE
-os.environ.setdefault("XLA_FLAGS", CPU_TEST_FLAGS)
+os.environ.setdefault(
+    "XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {FAST_COMPILE_FLAG}".strip()
+)
 # A persistent compilation cache for this run only: a folder made by the first process (pytest's
 # controller; xdist workers and the tests' subprocesses inherit it), removed at the end. Many test
 # files compile the same programs (and each file's programs are dropped after it, below); reading

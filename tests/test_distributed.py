@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import FAST_COMPILE_FLAG
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
@@ -36,6 +37,10 @@ def _env(cache: Path, **extra) -> dict:
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
     env.pop("XLA_FLAGS", None)
     env.update(extra)
+    # the suite's compile-time flag (tests/conftest.py), beside the test's own device count
+    flags = " ".join(f for f in (env.get("XLA_FLAGS", ""), FAST_COMPILE_FLAG) if f)
+    if flags:
+        env["XLA_FLAGS"] = flags
     return env
 
 
