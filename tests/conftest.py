@@ -4,10 +4,18 @@ Every test creates its arrays with an explicit dtype (float32 or float64); none 
 default dtype.
 """
 
-import importlib.util
+import importlib.metadata
 import os
 import shutil
 import tempfile
+
+
+def _has_accelerator_plugin() -> bool:
+    """A CUDA or ROCm plugin of jaxlib is installed (``make test DEVICE=gpu``, a device image):
+    the suite then runs on the accelerator and leaves XLA's flags alone."""
+    names = (d.metadata["Name"] or "" for d in importlib.metadata.distributions())
+    return any(n.lower().replace("_", "-").startswith(("jax-cuda", "jax-rocm")) for n in names)
+
 
 # On a CPU-only machine (CI) the suite compiles with XLA:CPU's older element-wise emitters
 # (--xla_cpu_use_fusion_emitters=false): a rollout or its gradient compiles in ~2/3 of the time,
@@ -15,9 +23,7 @@ import tempfile
 # suite's tiny batches do not feel. The library's users get XLA's default emitters: the console
 # scripts of test_cli run with those, and test_loop::test_default_cpu_emitters_give_the_same_numbers
 # compares the two on one rollout.
-FAST_COMPILE_FLAG = (
-    "" if importlib.util.find_spec("jax_cuda12_plugin") else "--xla_cpu_use_fusion_emitters=false"
-)
+FAST_COMPILE_FLAG = "" if _has_accelerator_plugin() else "--xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {FAST_COMPILE_FLAG}".strip()
 )
