@@ -71,17 +71,3 @@ def _free_compiled_programs():
 def pytest_unconfigure(config):
     if _OWNS_CACHE and not hasattr(config, "workerinput"):  # the controller, not an xdist worker
         shutil.rmtree(os.environ["DQJAX_TEST_XLA_CACHE"], ignore_errors=True)
-
-
-# The slowest files first: `--dist loadfile` hands out whole files, and a long file handed out
-# last keeps one worker busy while the other idles (≈ 15 % of a 2-core run's CPU went idle so).
-_SLOW_FIRST = (
-    "test_tuning.py", "test_distributed.py", "test_loop.py", "test_experiments_long.py",
-    "test_notebooks.py", "test_experiments.py", "test_kinematics.py", "test_results.py",
-    "test_cli.py", "test_parallel.py", "test_kernel.py", "test_controllers_as_data.py",
-)  # fmt: skip
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
