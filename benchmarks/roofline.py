@@ -86,7 +86,7 @@ def _prepare(chain, controller, batch, steps, kernel, record_every=None, loop="d
     from bench_rollout import _loop_kwargs  # noqa: PLC0415  (this folder: the loops' one source)
 
     R = importlib.import_module("dqjax.loop.rollout")
-    kw = {"plant": "panda", "solve": None, **_loop_kwargs(loop)}
+    kw = {"solve": None, **_loop_kwargs(loop)}  # the plant, and the solve if not the default
     from dqjax import defaults
     from dqjax.kinematics import forward_kinematics, sample_configurations
 
