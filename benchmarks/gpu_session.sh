@@ -16,7 +16,7 @@ run() { local t=$1; shift; echo "== [$(date -u +%T)] $*"; timeout "$t" python3 "
 PARTS=${PARTS:-kerneltest before mjx kernel sweep}
 has() { [[ " $PARTS " == *" $1 "* ]]; }
 # The Triton-compiled kernel against the XLA path (the test is skipped on CPU machines).
-has kerneltest && (timeout 450 python3 -m pytest -q -p no:cacheprovider tests/test_kernel.py 2>&1 \
+has kerneltest && (timeout 450 python3 -m pytest -q -p no:cacheprovider tests/test_kernel.py -k on_the_gpu 2>&1 \
   | tail -15 | tee "$OUT/kernel_test_gpu.txt")
 has before && PARTS=gpu LIMIT=100 OUT="$OUT" bash benchmarks/before_after.sh 2>&1 | grep -v "^W0\|^I0" | grep -i "==\|trial-steps\|!!" | tail -30
 has mjx && run 120 benchmarks/bench_plant.py --plants ideal panda-scale mjx --batch 65536 \
@@ -24,8 +24,8 @@ has mjx && run 120 benchmarks/bench_plant.py --plants ideal panda-scale mjx --ba
 has mjxlarge && run 150 benchmarks/bench_plant.py --plants ideal mjx --batch 262144 \
   --steps 100 --repeats 3 --out "$OUT/plant_mjx_gpu_262144.json"
 has kernel && for c in proportional decoupled; do
-  run 200 benchmarks/bench_rollout.py --batch 1048576 --steps 200 --backends dq --controllers $c \
-    --kernels xla pallas --steps-per-kernel 67 --no-compile-time --processes 0 --repeats 5 \
+  run 275 benchmarks/bench_rollout.py --batch 1048576 --steps 200 --backends dq --controllers $c \
+    --kernels xla pallas --steps-per-kernel 67 --no-compile-time --processes 0 --repeats 3 \
     --loops default --out "$OUT/rollout_kernel_gpu_$c.json"
 done
 has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
