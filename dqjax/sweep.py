@@ -494,6 +494,26 @@ def _run_locked(
                 tasks = [spans[i] for i in todo]
                 for pos, table in pool.imap_unordered(_worker_chunk, tasks):
                     finished(todo[pos], table)
+        elif len(todo) > 1 and evaluate is evaluate_chunk_rollout and _overlap_pays():
+            # Two chunks in flight: the next chunk's rollout runs on the device while the other
+            # thread's chunk builds its table on the host; tables are written in chunk order.
+            # Without the compile-ahead the first chunk runs alone: two threads must not both
+            # compile its programs.
+            from collections import deque  # noqa: PLC0415
+            from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+            in_flight: deque = deque()
+            job = _in_callers_context(evaluate)
+            with ThreadPoolExecutor(OVERLAP_CHUNKS, thread_name_prefix="dqjax-chunk") as pool_:
+                for submitted, i in enumerate(todo):
+                    a, b = spans[i]
+                    in_flight.append((i, pool_.submit(job, cfg, context, a, b)))
+                    if len(in_flight) == OVERLAP_CHUNKS or (submitted == 0 and ahead is None):
+                        j, future = in_flight.popleft()
+                        finished(j, future.result())
+                while in_flight:
+                    j, future = in_flight.popleft()
+                    finished(j, future.result())
         else:
             for i in todo:
                 a, b = spans[i]
@@ -727,6 +747,44 @@ def _compile_ahead_pays() -> bool:
     return len(available_cores()) >= COMPILE_AHEAD_MIN_CORES
 
 
+OVERLAP_CHUNKS = 2
+"""Chunks of a single-process sweep in flight at once on an accelerator (:func:`_overlap_pays`):
+while one chunk's table (trial descriptors, failure causes, pandas columns) is built on the host,
+the next chunk's rollout runs on the device."""
+
+
+def _overlap_pays() -> bool:
+    """Chunks overlap where the rollouts run on an accelerator: there the host is idle while the
+    device computes, and the table of a chunk costs about as much as its rollout (a million-goal
+    sweep on an H100: 35.7 s of tables beside 43.8 s of rollouts). On a CPU the rollout already
+    uses the cores the table would need, so chunks run one after the other."""
+    import jax  # noqa: PLC0415
+
+    return jax.default_backend() != "cpu"
+
+
+def _in_callers_context(fn):
+    """``fn`` wrapped to run in another thread with this thread's JAX settings (``x64`` and the
+    default device are per-thread context settings in JAX)."""
+    import contextlib  # noqa: PLC0415
+    import functools  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    x64 = bool(getattr(jax.config, "jax_enable_x64", False))
+    device = getattr(jax.config, "jax_default_device", None)
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with contextlib.ExitStack() as stack:
+            if device is not None:
+                stack.enter_context(jax.default_device(device))
+            stack.enter_context(jax.enable_x64(x64))
+            return fn(*args, **kwargs)
+
+    return run
+
+
 class _CompileAhead:
     """Compiles a sweep's chunk programs (the rollout, the trial descriptors, the failure
     causes) in a thread while the trials are drawn: XLA compiles without Python's lock, so on a
@@ -739,21 +797,12 @@ class _CompileAhead:
     def __init__(self, cfg: SweepConfig):
         import threading  # noqa: PLC0415
 
-        import jax  # noqa: PLC0415
-
         self.error: BaseException | None = None
-        x64 = bool(getattr(jax.config, "jax_enable_x64", False))
-        device = getattr(jax.config, "jax_default_device", None)
+        compile_chunk = _in_callers_context(_compile_chunk)
 
         def run():
-            import contextlib  # noqa: PLC0415
-
             try:
-                with contextlib.ExitStack() as stack:
-                    if device is not None:
-                        stack.enter_context(jax.default_device(device))
-                    stack.enter_context(jax.enable_x64(x64))
-                    _compile_chunk(cfg)
+                compile_chunk(cfg)
             except BaseException as exc:  # noqa: BLE001  (reported by join)
                 self.error = exc
 

@@ -20,10 +20,16 @@ def _has_accelerator_plugin() -> bool:
 # On a CPU-only machine (CI) the suite compiles with XLA:CPU's older element-wise emitters
 # (--xla_cpu_use_fusion_emitters=false): a rollout or its gradient compiles in ~2/3 of the time,
 # and compilation is most of the suite's time, while the programs run 2-2.5x slower, which the
-# suite's tiny batches do not feel. The library's users get XLA's default emitters: the console
-# scripts of test_cli run with those, and test_loop::test_default_cpu_emitters_give_the_same_numbers
-# compares the two on one rollout.
-FAST_COMPILE_FLAG = "" if _has_accelerator_plugin() else "--xla_cpu_use_fusion_emitters=false"
+# suite's tiny batches do not feel. LLVM's expensive passes (vectorisation, unrolling: no
+# reassociation, so the same numbers) are off too (--xla_llvm_disable_expensive_passes: 3-10 % of
+# a compile). The library's users get XLA's defaults: the console scripts of test_cli run with
+# those, and test_loop::test_default_cpu_emitters_give_the_same_numbers compares the two on one
+# rollout.
+FAST_COMPILE_FLAG = (
+    ""
+    if _has_accelerator_plugin()
+    else "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+)
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count=1 {FAST_COMPILE_FLAG}".strip()
 )

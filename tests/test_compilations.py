@@ -87,3 +87,51 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
     assert rollouts == 1, counts  # six settings, three laws: one compiled rollout
     assert max(ours.values()) == 1, ours
     assert len(per_chunk) == 2 and per_chunk[1] == [], per_chunk  # the shorter chunk: nothing
+
+
+def test_chunks_overlapped_on_an_accelerator_give_the_same_table(tmp_path, monkeypatch):
+    """On an accelerator two chunks are in flight (one's rollout on the device, the other's table
+    on the host; ``sweep._overlap_pays``): forced here on the CPU, the table equals the one of
+    chunks run one after the other, and the chunks ran in the worker threads, both at once."""
+    import threading
+    import time
+
+    import pandas as pd
+
+    def cfg_in(name):
+        return config.from_mapping(
+            {
+                "controllers": ["proportional", "sjoberg", "decoupled"],
+                "gains": {"k_all": [1, 3]},
+                "trials": 10,
+                "chunk_size": 6,  # the previous test's programs (this module's jit caches)
+                "duration": 0.02,
+                "out": str(tmp_path / name),
+            }
+        )
+
+    sequential = sweep.run_sweep(cfg_in("one"), progress=False, figures=False, log=lambda m: None)
+    real = sweep.evaluate_chunk_rollout
+    running, seen = [0], []
+    lock = threading.Lock()
+
+    def evaluate_chunk(cfg, ctx, start, stop):
+        with lock:
+            running[0] += 1
+            seen.append((threading.current_thread().name, running[0], jax.config.jax_enable_x64))
+        time.sleep(0.5)  # both chunks are submitted before either ends
+        try:
+            return real(cfg, ctx, start, stop)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(sweep, "evaluate_chunk_rollout", evaluate_chunk)
+    monkeypatch.setattr(sweep, "_overlap_pays", lambda: True)
+    monkeypatch.setattr(sweep, "_compile_ahead_pays", lambda: True)
+    overlapped = sweep.run_sweep(cfg_in("two"), progress=False, figures=False, log=lambda m: None)
+    assert len(seen) == 2 and all(name.startswith("dqjax-chunk") for name, _, _ in seen), seen
+    assert max(k for _, k, _ in seen) == 2, seen  # the two chunks were in flight together
+    assert all(x64 == jax.config.jax_enable_x64 for _, _, x64 in seen)  # the caller's settings
+    pd.testing.assert_frame_equal(overlapped.table, sequential.table)
+    pd.testing.assert_frame_equal(overlapped.summary, sequential.summary)

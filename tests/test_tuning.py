@@ -90,15 +90,20 @@ def _value_and_grad(controller, plant, q0, goal, params):
 def test_gradient_matches_central_differences_float64(controller, gains, plant):
     q0, goal = _trials(jnp.float64)
     params = tuning.to_params({k: np.float64(v) for k, v in gains.items()})
-    f = _loss(controller, plant, q0, goal)
     value, grads = _value_and_grad(controller, plant, q0, goal, params)
     assert np.isfinite(float(value)) and float(value) > 0
-    np.testing.assert_allclose(float(value), float(f(params)), rtol=1e-12)
+    if controller == CASES[0][0]:  # the objective alone is a second program (one law suffices)
+        f = _loss(controller, plant, q0, goal)
+        np.testing.assert_allclose(float(value), float(f(params)), rtol=1e-12)
+
+    def f_value(p):  # the objective's value, from the gradient program already compiled
+        return float(_value_and_grad(controller, plant, q0, goal, p)[0])
+
     h = 1e-5
     for name in params:
         up = {**params, name: params[name] + h}
         down = {**params, name: params[name] - h}
-        fd = (float(f(up)) - float(f(down))) / (2 * h)
+        fd = (f_value(up) - f_value(down)) / (2 * h)
         g = float(grads[name])
         scale = max(abs(fd), 1e-6 * abs(float(value)))
         assert abs(g - fd) <= 1e-4 * scale, (name, g, fd)
