@@ -11,8 +11,15 @@ attributed to the phase that caused them:
 - ``rollout_compile`` / ``rollout_run``: the closed-loop rollouts of every chunk;
 - ``table``: trial descriptors, failure causes and the pandas tables of the chunks, the merge
   and the summary (compilations included: ``table_compile``);
-- ``parquet``: the chunk files and ``results.parquet``; ``figures``: the PNGs;
+- ``parquet``: the chunk files and ``results.parquet`` (which is written in a thread while the
+  figures are drawn: ``parquet_beside_figures``, not part of the sum); ``figures``: the PNGs;
 - ``other``: the rest of the wall time (argument checks, the summary print, process exit).
+
+Where a sweep overlaps its chunks (two in flight on an accelerator: ``dqjax.sweep._overlap_pays``)
+the rollouts and tables run in two threads at once: the row then gives the chunk loop's wall
+time (``chunks_overlapped_wall_s``) with the threads' sums beside it (``thread_rollout_s``,
+``thread_table_s``), ``rollout_fraction`` is ``None`` and ``chunks_overlapped_fraction`` (the
+loop's share, an upper bound of the rollouts') takes its place.
 
 ``rollout_fraction`` is ``rollout_run / wall``: the share of the job that is the computation the
 user asked for. Runs: ``cold`` (``DQJAX_CACHE_DIR=off``: every program compiled), ``prime``
@@ -126,7 +133,12 @@ def _child(spec: dict) -> None:
     sweep.build_context = timed("sampling", sweep.build_context)
     sweep.evaluate_chunk_rollout = timed("chunks", sweep.evaluate_chunk_rollout)
     results._chunk_metrics = timed("rollout", results._chunk_metrics)
-    sweep._write_parquet_atomic = timed("parquet", sweep._write_parquet_atomic)
+    write_parquet = sweep._write_parquet_atomic
+    chunk_files = timed("parquet_chunks", write_parquet)  # inside the chunk loop
+    merged_file = timed("parquet", write_parquet)
+    sweep._write_parquet_atomic = lambda table, path: (
+        chunk_files if Path(path).parent.name == "chunks" else merged_file
+    )(table, path)
     sweep.summarize = timed("summary", sweep.summarize)
     plotting.sweep_figures = timed("figures", plotting.sweep_figures)
     if hasattr(sweep, "_compile_chunk"):  # compiled ahead, in a thread, while sampling
@@ -134,6 +146,25 @@ def _child(spec: dict) -> None:
             sweep._compile_chunk = lambda cfg: None
         sweep._compile_chunk = timed("ahead", sweep._compile_chunk)
         sweep._CompileAhead.join = timed("ahead_wait", sweep._CompileAhead.join)
+    span: list[float] = []  # the overlapped chunks' first start and last end (threads)
+    if hasattr(sweep, "_in_callers_context"):
+        in_context = sweep._in_callers_context
+
+        def spanned(fn):
+            job = in_context(fn)
+            if fn is not sweep.evaluate_chunk_rollout:  # the compile-ahead thread's job
+                return job
+
+            def run(*args, **kwargs):
+                t0 = time.perf_counter()
+                try:
+                    return job(*args, **kwargs)
+                finally:
+                    span[:] = [min(span[:1] or [t0]), time.perf_counter()]
+
+            return run
+
+        sweep._in_callers_context = spanned
     argv = ["sweep", *spec["args"], "--out", spec["out"], "--overwrite", "--no-progress"]
     cli.setup_process()
     t_sweep = time.time()
@@ -150,6 +181,7 @@ def _child(spec: dict) -> None:
                 "t_end": t_end,
                 "phases": phases,
                 "compiles": compiles,
+                "overlap_span": span[1] - span[0] if span else None,
                 "device": device_label(),
                 "devices": [str(d) for d in jax.devices()],
                 "jax": jax.__version__,
@@ -250,7 +282,9 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, process
         "rollout_run_s": ph.get("rollout", 0.0) - cp.get("rollout", 0.0),
         "table_s": table,
         "table_compile_s": cp.get("chunks", 0.0) + cp.get("summary", 0.0),
-        "parquet_s": ph.get("parquet", 0.0),
+        "parquet_s": ph.get("parquet", 0.0) + ph.get("parquet_chunks", 0.0),
+        # results.parquet, written in a thread while the figures are drawn (not in the sum)
+        "parquet_beside_figures_s": ph.get("thread:parquet", 0.0),
         "figures_s": ph.get("figures", 0.0),
         "compile_other_s": cp.get("other", 0.0) + cp.get("figures", 0.0),
         "device": r["device"],
@@ -264,8 +298,24 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, process
             "rollout_run_s", "table_s", "parquet_s", "figures_s",
         )
     )  # fmt: skip
+    overlap = r.get("overlap_span")
+    if overlap is not None:
+        # Chunks in flight together (sweep._overlap_pays, accelerators): their rollouts and
+        # tables ran in two threads at once, so the phases do not add up to the wall time. The
+        # chunk loop's wall time is its own phase; the threads' sums are reported beside it
+        # (their rollout time includes waiting for the other thread's work on the device).
+        t_roll = ph.get("thread:rollout", 0.0) - cp.get("thread:rollout", 0.0)
+        row["chunks_overlapped_wall_s"] = overlap
+        row["thread_rollout_s"] = t_roll
+        row["thread_table_s"] = ph.get("thread:chunks", 0.0) - ph.get("thread:rollout", 0.0)
+        # the chunk files are written by the main thread inside the chunk loop's span
+        known += overlap - ph.get("parquet_chunks", 0.0)
     row["other_s"] = row["wall_s"] - known
-    row["rollout_fraction"] = row["rollout_run_s"] / row["wall_s"]
+    # overlapped, the rollouts' own share is not measured on the host: the chunk loop's share
+    # (rollouts and tables together) bounds it from above
+    row["rollout_fraction"] = row["rollout_run_s"] / row["wall_s"] if overlap is None else None
+    if overlap is not None:
+        row["chunks_overlapped_fraction"] = overlap / row["wall_s"]
     return row
 
 
@@ -276,8 +326,14 @@ def _line(row: dict) -> str:
         f"{r['sampling_compile_s']} compile + {r['sampling_run_s']} run (compiling ahead "
         f"{r['compile_ahead_s']}) | rollout "
         f"{r['rollout_compile_s']} compile + {r['rollout_run_s']} run | table {r['table_s']} | "
-        f"parquet {r['parquet_s']} | figures {r['figures_s']} | other {r['other_s']} | rollouts "
-        f"{100 * row['rollout_fraction']:.0f} % of the wall time"
+        f"parquet {r['parquet_s']} | figures {r['figures_s']} | other {r['other_s']} | "
+        + (
+            f"rollouts {100 * row['rollout_fraction']:.0f} % of the wall time"
+            if row["rollout_fraction"] is not None
+            else f"chunks overlapped {r['chunks_overlapped_wall_s']} s (threads: rollouts "
+            f"{r['thread_rollout_s']}, tables {r['thread_table_s']}), "
+            f"{100 * row['chunks_overlapped_fraction']:.0f} % of the wall time"
+        )
     )
 
 
@@ -359,8 +415,10 @@ def main(argv=None) -> None:
         "end_to_end_trial_steps_per_s": {
             r["run"]: sizes["trial_steps"] / r["wall_s"] for r in rows
         },
-        "rollout_trial_steps_per_s": {
-            r["run"]: sizes["trial_steps"] / max(r["rollout_run_s"], 1e-9) for r in rows
+        "rollout_trial_steps_per_s": {  # not measured where the chunks overlapped
+            r["run"]: sizes["trial_steps"] / max(r["rollout_run_s"], 1e-9)
+            for r in rows
+            if r["rollout_fraction"] is not None
         },
         "notes": args.notes,
         "root": args.root,

@@ -64,6 +64,13 @@ def _thin(n: int, points: int = CURVE_POINTS) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, points).round().astype(np.int64))
 
 
+def _controller_order(table: pd.DataFrame) -> dict[str, int]:
+    """The table's controllers in order of first appearance, numbered (their colour index).
+    ``unique`` rather than a Python loop over the column: iterating a million-row string column
+    element by element took most of a large sweep's figure time."""
+    return {c: i for i, c in enumerate(pd.unique(table["controller"]))}
+
+
 def controller_color(name: str, index: int = 0) -> str:
     """The colour of a controller in every figure (tab10 for names not in the table)."""
     return CONTROLLER_COLORS.get(name, f"C{index % 10}")
@@ -108,7 +115,7 @@ def _cdf_figure(table, panels, path, title):
     panels = [p for p in panels if p[0] in table.columns] or panels[:1]
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
     groups = _groups(table)
-    ctrl_index = {c: i for i, c in enumerate(dict.fromkeys(table["controller"]))}
+    ctrl_index = _controller_order(table)
     for ax, (column, xlabel, scale, mask_fn, log) in zip(axes[0], panels, strict=True):
         if column not in table.columns:
             ax.text(0.5, 0.5, f"no column {column!r}", ha="center", transform=ax.transAxes)
@@ -156,7 +163,7 @@ def survival_figure(table: pd.DataFrame, path: str | Path) -> Path:
     from dqjax.results import kaplan_meier  # noqa: PLC0415
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    ctrl_index = {c: i for i, c in enumerate(dict.fromkeys(table["controller"]))}
+    ctrl_index = _controller_order(table)
     horizon = float((table["steps"] * table["dt"]).max()) if "steps" in table else None
     for ctrl, setting, sub, ls in _groups(table):
         ok = _ok(sub) & (sub["valid"].to_numpy(bool) if "valid" in sub else True)
@@ -241,7 +248,7 @@ def sweep_figures(table: pd.DataFrame, summary: pd.DataFrame, folder: str | Path
             100 * summary["success_hi"].to_numpy(float) - rate,
         ]
     )
-    order = {c: i for i, c in enumerate(dict.fromkeys(summary["controller"]))}
+    order = _controller_order(summary)
     colors = [controller_color(c, order[c]) for c in summary["controller"]]
     ax.barh(y, rate, xerr=err, color=colors, capsize=3, alpha=0.85)
     ax.set_yticks(y, labels, fontsize=8)

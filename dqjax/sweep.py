@@ -548,15 +548,22 @@ def _run_locked(
         log(f"stopped after {len(tables)} of {n_chunks} chunks; run again with --resume to finish")
         return SweepResult(merged, pd.DataFrame(), out, tuple(files), False)
     summary = summarize(merged)
-    _write_parquet_atomic(merged, out / RESULTS_FILE)
-    tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
-    summary.to_csv(tmp, index=False)
-    os.replace(tmp, out / SUMMARY_FILE)
-    files += [out / RESULTS_FILE, out / SUMMARY_FILE]
-    if figures:
-        from dqjax import plotting  # noqa: PLC0415
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
-        files += plotting.sweep_figures(merged, summary, out / FIGURE_DIR)
+    # The merged table is written in a thread while the figures are drawn (pyarrow writes without
+    # Python's lock); COMPLETE waits for both.
+    figure_files: list[Path] = []
+    with ThreadPoolExecutor(1, thread_name_prefix="dqjax-results") as writer:
+        table_written = writer.submit(_write_parquet_atomic, merged, out / RESULTS_FILE)
+        tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
+        summary.to_csv(tmp, index=False)
+        os.replace(tmp, out / SUMMARY_FILE)
+        if figures:
+            from dqjax import plotting  # noqa: PLC0415
+
+            figure_files = plotting.sweep_figures(merged, summary, out / FIGURE_DIR)
+        table_written.result()
+    files += [out / RESULTS_FILE, out / SUMMARY_FILE, *figure_files]
     files.append(_write_complete(out, n_chunks, len(merged), figures))  # the very last write
     return SweepResult(merged, summary, out, tuple(files), True)
 
