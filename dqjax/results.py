@@ -938,7 +938,10 @@ def summarize(
     if missing:
         raise InputError(f"summarize: columns {missing} not in the table")
     metrics = [m for m in metrics if m in table.columns]
-    t = table.copy()
+    # Only the columns read below: copying and grouping all ~90 columns of a large table was
+    # most of the summary's time (a million-goal sweep's 7·10⁶ rows).
+    read = ["valid", "diverged", "converged", "t_converge", "steps", "dt", "failure", *metrics]
+    t = table[list(dict.fromkeys([*by, *(c for c in read if c in table.columns)]))].copy()
     valid = t["valid"].astype(bool) if "valid" in t else pd.Series(True, index=t.index)
     diverged = t["diverged"].astype(bool) if "diverged" in t else pd.Series(False, index=t.index)
     t["_stat"] = valid & ~diverged
