@@ -10,6 +10,7 @@ from collections import Counter
 from pathlib import Path
 
 import jax
+import pytest
 
 from dqjax import config, sweep
 
@@ -89,10 +90,13 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
     assert len(per_chunk) == 2 and per_chunk[1] == [], per_chunk  # the shorter chunk: nothing
 
 
-def test_chunks_overlapped_on_an_accelerator_give_the_same_table(tmp_path, monkeypatch):
+@pytest.mark.parametrize("ahead", [True, False], ids=["compiled-ahead", "first-chunk-alone"])
+def test_chunks_overlapped_on_an_accelerator_give_the_same_table(tmp_path, monkeypatch, ahead):
     """On an accelerator two chunks are in flight (one's rollout on the device, the other's table
     on the host; ``sweep._overlap_pays``): forced here on the CPU, the table equals the one of
-    chunks run one after the other, and the chunks ran in the worker threads, both at once."""
+    chunks run one after the other, and the chunks ran in the worker threads, both at once when
+    the programs were compiled ahead; without, the first chunk runs alone (two threads must not
+    compile its programs twice)."""
     import threading
     import time
 
@@ -128,10 +132,11 @@ def test_chunks_overlapped_on_an_accelerator_give_the_same_table(tmp_path, monke
 
     monkeypatch.setattr(sweep, "evaluate_chunk_rollout", evaluate_chunk)
     monkeypatch.setattr(sweep, "_overlap_pays", lambda: True)
-    monkeypatch.setattr(sweep, "_compile_ahead_pays", lambda: True)
+    monkeypatch.setattr(sweep, "_compile_ahead_pays", lambda: ahead)
     overlapped = sweep.run_sweep(cfg_in("two"), progress=False, figures=False, log=lambda m: None)
     assert len(seen) == 2 and all(name.startswith("dqjax-chunk") for name, _, _ in seen), seen
-    assert max(k for _, k, _ in seen) == 2, seen  # the two chunks were in flight together
+    # compiled ahead: the two chunks were in flight together; else the first ran alone
+    assert max(k for _, k, _ in seen) == (2 if ahead else 1), seen
     assert all(x64 == jax.config.jax_enable_x64 for _, _, x64 in seen)  # the caller's settings
     pd.testing.assert_frame_equal(overlapped.table, sequential.table)
     pd.testing.assert_frame_equal(overlapped.summary, sequential.summary)
