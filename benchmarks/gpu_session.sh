@@ -33,4 +33,6 @@ has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs c
 has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
   --out "$OUT/sweep_million_gpu.json"
 has roofline && run 150 benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
+has rooflinedec && run 150 benchmarks/roofline.py --loops paper default --controllers decoupled \
+  --out "$OUT/roofline_gpu_decoupled.json"
 date -u

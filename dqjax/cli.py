@@ -480,12 +480,15 @@ def setup_process() -> None:
     """Process-wide JAX settings of the command-line programs (``dqjax``, ``python -m
     dqjax.demo``), made before JAX starts: one CPU device per core
     (:func:`dqjax.parallel.use_cpu_cores`) and the persistent compilation cache
-    (:func:`dqjax.parallel.enable_compilation_cache`, ``DQJAX_CACHE_DIR=off`` turns it off).
+    (:func:`dqjax.parallel.enable_compilation_cache`, ``DQJAX_CACHE_DIR=off`` turns it off),
+    and fewer garbage collections while programs are traced
+    (:func:`dqjax.parallel.raise_gc_thresholds`).
     :func:`main` itself, called as a library function, changes no global setting."""
-    from dqjax.parallel import enable_compilation_cache, use_cpu_cores
+    from dqjax.parallel import enable_compilation_cache, raise_gc_thresholds, use_cpu_cores
 
     use_cpu_cores(warn=False)
     enable_compilation_cache()
+    raise_gc_thresholds()
 
 
 def entry() -> int:

@@ -239,6 +239,26 @@ def compilation_cache_dir(path: str | os.PathLike | None = None) -> str | None:
     return os.path.join(base, _machine_tag())
 
 
+GC_THRESHOLDS = (50_000, 20, 20)
+"""Python's cyclic-GC thresholds of the command-line programs and the test suite
+(:func:`raise_gc_thresholds`); Python's defaults are ``(700, 10, 10)``."""
+
+
+def raise_gc_thresholds() -> None:
+    """Collect cyclic garbage less often (:data:`GC_THRESHOLDS`), process-wide.
+
+    Tracing a closed loop or its gradient creates millions of short-lived Python objects, and with
+    Python's default thresholds the collector runs over a growing heap again and again: on the
+    2-core CPU, tracing the tuning gradient of the default loop took 13-16 s with the defaults and
+    10-12 s with these (alternated runs, ``docs/performance.md``). Reference counting still frees
+    everything that is not in a cycle at once; cycles wait longer. For programs (the CLI, the
+    test suite), not for a library call: it changes the interpreter's state.
+    """
+    import gc
+
+    gc.set_threshold(*GC_THRESHOLDS)
+
+
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | None:
     """Keep compiled XLA programs on disk (JAX's persistent compilation cache), so that a later
     process reuses them: the rollout's first call drops from ~4.5 s to ~1 s on the 2-core CPU.

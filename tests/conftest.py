@@ -49,9 +49,11 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-from dqjax.parallel import enable_compilation_cache  # noqa: E402
+from dqjax.parallel import enable_compilation_cache, raise_gc_thresholds  # noqa: E402
 
 enable_compilation_cache()
+# as the command line does: tracing the suite's gradients is ~20 % faster with fewer collections
+raise_gc_thresholds()
 # Start JAX's backends now, with one CPU device: a test that calls the CLI (which asks for one
 # device per core before JAX starts) must not change the device count of the tests after it.
 jax.devices()

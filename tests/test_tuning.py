@@ -109,16 +109,29 @@ def test_gradient_matches_central_differences_float64(controller, gains, plant):
         assert abs(g - fd) <= 1e-4 * scale, (name, g, fd)
 
 
+# The defaults: the "panda" plant and the flange-frame solve with variable damping, a bounded law
+# with its bounds fixed (what `tune` tunes by default). In float32 this is the program that
+# test_tuning_on_the_panda_plant_keeps_the_bounds_fixed compiles: the two share it.
+DEFAULT_CASE = ("bounded_ratio", {"k_r": 3.0, "k_t": 3.0}, "panda")
+DEFAULT_FIXED = {"theta_mu": 0.5, "d_mu": 0.1}
+
+
 @pytest.mark.parametrize(
     "controller,gains,plant,dtype",
-    [(*CASES[0], jnp.float32), (*CASES[0], jnp.float64), (*CASES[1], jnp.float64)],
+    [(*CASES[0], jnp.float64), (*CASES[1], jnp.float64), (*DEFAULT_CASE, jnp.float32)],
 )
 def test_gradients_finite_at_edge_cases(controller, gains, plant, dtype):
     # A NaN in any trial's gradient would propagate into the batch mean, so one batch holding
     # goal = start, a pure translation and two normal goals checks them all.
     q0, goal = _edge_trials(dtype)
     params = {k: jnp.asarray(np.log(v), dtype) for k, v in gains.items()}
-    value, grads = _value_and_grad(controller, plant, q0, goal, params)
+    if plant == "panda":
+        kw = {**COMMON, "solve": None}
+        value, grads = tuning.value_and_grad(
+            params, CHAIN, controller, q0, goal, fixed_gains=DEFAULT_FIXED, plant=plant, **kw
+        )
+    else:
+        value, grads = _value_and_grad(controller, plant, q0, goal, params)
     assert np.isfinite(float(value)) and value.dtype == dtype
     for name, g in grads.items():
         assert np.isfinite(float(g)), name
@@ -239,10 +252,11 @@ def test_second_call_with_new_values_does_not_recompile():
 def test_tuning_on_the_panda_plant_keeps_the_bounds_fixed():
     """The defaults (the "panda" plant, the flange-frame solve with variable damping): finite
     gradients, and the bounds θ_μ, d_μ of a bounded law are not tuned unless asked."""
-    start = {"k_r": 3.0, "k_t": 3.0, "theta_mu": 0.5, "d_mu": 0.1}
+    controller, gains, plant = DEFAULT_CASE
+    start = {**gains, **DEFAULT_FIXED}
     result = tuning.tune(
         CHAIN,
-        "bounded_ratio",
+        controller,
         initial_gains=start,
         sampler=_sampler,
         dt=DT,
@@ -252,7 +266,7 @@ def test_tuning_on_the_panda_plant_keeps_the_bounds_fixed():
         batch_size=N,
         learning_rate=0.2,
         held_out=N,
-        dtype=jnp.float64,
+        dtype=jnp.float32,  # the edge-case test's float32 program (no second compilation)
         progress=False,
     )
     assert np.all(np.isfinite(result.history["objective"]))

@@ -18,7 +18,16 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from dqjax import defaults
-from dqjax._numerics import as_float, materialize, sadd, safe_sqrt, sarray, smul, sneg
+from dqjax._numerics import (
+    as_float,
+    fusion_boundaries,
+    materialize,
+    sadd,
+    safe_sqrt,
+    sarray,
+    smul,
+    sneg,
+)
 from dqjax.errors import InputError
 
 __all__ = [
@@ -179,6 +188,22 @@ def _spd_solve_components(A, b):
     return _spd_solve(A, [sarray(v, like) for v in b])
 
 
+def _no_boundaries(rule):
+    """A JVP rule traced without CPU fusion boundaries (``materialize``). JAX traces a rule
+    when it differentiates, which for a ``jit`` inside the differentiated function is after that
+    function's own trace (and its ``fusion_boundaries`` context) has ended: without this, the
+    gradient program of the closed loop held 28 boundary loops of the factorisations, and they
+    lengthened its compile. A differentiated program gets no boundaries anyway
+    (``StepConfig.trace_context``)."""
+
+    @functools.wraps(rule)
+    def traced_without(*args):
+        with fusion_boundaries(False):
+            return rule(*args)
+
+    return traced_without
+
+
 @jax.custom_jvp
 def _spd_solve(A, b):
     """``w = A⁻¹ b`` by the unrolled Cholesky factorisation (``A``: dict of 21 arrays, ``b``: list
@@ -189,6 +214,7 @@ def _spd_solve(A, b):
 
 
 @_spd_solve.defjvp
+@_no_boundaries
 def _spd_solve_jvp(primals, tangents):
     # A w = b  ⇒  dA w + A dw = db: two substitutions with the primal factor, linear in (dA, db)
     # (and so transposable for reverse mode).
@@ -271,6 +297,7 @@ def _sigma2_of_gram(A0, iterations):
 
 
 @_sigma2_of_gram.defjvp
+@_no_boundaries
 def _sigma2_of_gram_jvp(iterations, primals, tangents):
     # With A = A₀ + z₀ I, y₀ the start vector and m_j = y₀ᵀ A⁻ʲ y₀, the Rayleigh quotient of
     # k iterations is r = m_2k / m_(2k+1), and dm_j = −Σ_{i=1..j} y_iᵀ dA y_(j+1−i) with
