@@ -33,8 +33,15 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     nb = nbformat.read(path, as_version=4)
     # The kernel reads and writes the suite's compilation cache (conftest's DQJAX_CACHE_DIR, in
     # its environment), as dqjax's command line and experiments do: programs that a test or
-    # another notebook compiled are not compiled again. Only this in-memory copy gets the cell.
-    setup = "from dqjax.parallel import enable_compilation_cache\nenable_compilation_cache()"
+    # another notebook compiled are not compiled again. It runs with float64 enabled, as the
+    # suite does (conftest; every array has an explicit dtype): JAX's cache key holds that
+    # setting, and gain_tuning.ipynb's quick programs are those of the gain-tuning experiment
+    # (tests/test_experiments_long.py), compiled once for both. Only this in-memory copy gets
+    # the cell; `make notebooks` runs the committed notebooks as a user does.
+    setup = (
+        "import jax\njax.config.update('jax_enable_x64', True)\n"
+        "from dqjax.parallel import enable_compilation_cache\nenable_compilation_cache()"
+    )
     nb.cells.insert(0, nbformat.v4.new_code_cell(setup))
     client = NotebookClient(
         nb,
