@@ -1,6 +1,7 @@
-"""The three longest experiments (gain tuning, theory checks, Panda limits) at their --quick size:
-a file of their own, so that ``pytest -n 2 --dist loadfile`` can give them to another worker than
-the rest of ``test_experiments.py`` (in one file they were the suite's critical path)."""
+"""Two of the longest experiments (theory checks, Panda limits) at their --quick size: a file of
+their own, so that ``pytest -n 2 --dist loadfile`` can give them to another worker than the rest
+of ``test_experiments.py`` (in one file they were the suite's critical path). The third, gain
+tuning, runs in tests/test_notebooks.py, before the notebook that compiles the same programs."""
 
 from __future__ import annotations
 
@@ -8,11 +9,6 @@ import json
 
 import pandas as pd
 from test_experiments import _run  # the same runner and output checks (tests/ is on sys.path)
-
-
-def test_gain_tuning(tmp_path):
-    out, res = _run("gain_tuning", tmp_path)
-    assert (out / "summary.json").is_file()
 
 
 def test_theory_checks(tmp_path):

@@ -24,6 +24,17 @@ def test_notebooks_are_found():
     assert {"quickstart.ipynb", "sweep_exploration.ipynb"} <= names
 
 
+def test_gain_tuning_experiment(tmp_path):
+    """experiments/gain_tuning.py at its --quick size writes its outputs. It runs here, in this
+    file's worker and before the notebooks: gain_tuning.ipynb's quick programs are the same
+    (dt, steps, plant, weights, batch), and the notebook reads them from the cache this writes
+    (52 s alone, 26 s after it, on the 2-core CPU)."""
+    from test_experiments import _run  # the same runner and output checks (tests/ is on sys.path)
+
+    out, _ = _run("gain_tuning", tmp_path)
+    assert (out / "summary.json").is_file()
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DQJAX_QUICK", "1")
@@ -36,7 +47,7 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     # another notebook compiled are not compiled again. It runs with float64 enabled, as the
     # suite does (conftest; every array has an explicit dtype): JAX's cache key holds that
     # setting, and gain_tuning.ipynb's quick programs are those of the gain-tuning experiment
-    # (tests/test_experiments_long.py), compiled once for both. Only this in-memory copy gets
+    # (test_gain_tuning_experiment, above), compiled once for both. Only this in-memory copy gets
     # the cell; `make notebooks` runs the committed notebooks as a user does.
     setup = (
         "import jax\njax.config.update('jax_enable_x64', True)\n"
