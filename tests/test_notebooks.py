@@ -12,6 +12,7 @@ from pathlib import Path
 import nbformat
 import pytest
 from nbclient import NotebookClient
+from test_experiments import _run  # the same runner and output checks (tests/ is on sys.path)
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 # A code cell that produces no output by design (imports, definitions) carries this tag in its
@@ -29,8 +30,6 @@ def test_gain_tuning_experiment(tmp_path):
     file's worker and before the notebooks: gain_tuning.ipynb's quick programs are the same
     (dt, steps, plant, weights, batch), and the notebook reads them from the cache this writes
     (52 s alone, 26 s after it, on the 2-core CPU)."""
-    from test_experiments import _run  # the same runner and output checks (tests/ is on sys.path)
-
     out, _ = _run("gain_tuning", tmp_path)
     assert (out / "summary.json").is_file()
 

@@ -82,8 +82,10 @@ def _loss(controller, plant, q0, goal):
     return f
 
 
-def _value_and_grad(controller, plant, q0, goal, params):
-    return tuning.value_and_grad(params, CHAIN, controller, q0, goal, plant=plant, **COMMON)
+def _value_and_grad(controller, plant, q0, goal, params, **settings):
+    """``tuning.value_and_grad`` with :data:`COMMON`, ``settings`` overriding it."""
+    kw = {**COMMON, **settings}
+    return tuning.value_and_grad(params, CHAIN, controller, q0, goal, plant=plant, **kw)
 
 
 @pytest.mark.parametrize("controller,gains,plant", CASES)
@@ -114,24 +116,23 @@ def test_gradient_matches_central_differences_float64(controller, gains, plant):
 # test_tuning_on_the_panda_plant_keeps_the_bounds_fixed compiles: the two share it.
 DEFAULT_CASE = ("bounded_ratio", {"k_r": 3.0, "k_t": 3.0}, "panda")
 DEFAULT_FIXED = {"theta_mu": 0.5, "d_mu": 0.1}
+DEFAULT_SETTINGS = {"solve": None, "fixed_gains": DEFAULT_FIXED}
 
 
 @pytest.mark.parametrize(
-    "controller,gains,plant,dtype",
-    [(*CASES[0], jnp.float64), (*CASES[1], jnp.float64), (*DEFAULT_CASE, jnp.float32)],
+    "controller,gains,plant,settings,dtype",
+    [
+        (*CASES[0], {}, jnp.float64),
+        (*CASES[1], {}, jnp.float64),
+        (*DEFAULT_CASE, DEFAULT_SETTINGS, jnp.float32),
+    ],
 )
-def test_gradients_finite_at_edge_cases(controller, gains, plant, dtype):
+def test_gradients_finite_at_edge_cases(controller, gains, plant, settings, dtype):
     # A NaN in any trial's gradient would propagate into the batch mean, so one batch holding
     # goal = start, a pure translation and two normal goals checks them all.
     q0, goal = _edge_trials(dtype)
     params = {k: jnp.asarray(np.log(v), dtype) for k, v in gains.items()}
-    if plant == "panda":
-        kw = {**COMMON, "solve": None}
-        value, grads = tuning.value_and_grad(
-            params, CHAIN, controller, q0, goal, fixed_gains=DEFAULT_FIXED, plant=plant, **kw
-        )
-    else:
-        value, grads = _value_and_grad(controller, plant, q0, goal, params)
+    value, grads = _value_and_grad(controller, plant, q0, goal, params, **settings)
     assert np.isfinite(float(value)) and value.dtype == dtype
     for name, g in grads.items():
         assert np.isfinite(float(g)), name
