@@ -26,13 +26,16 @@ STAMP := $(VENV)/.installed-$(subst $(COMMA),-,$(EXTRAS))
 
 .PHONY: demo test lint format bench notebooks clean
 
-# uv installs the pinned set in ~15 s where pip takes ~60 s on the 2-core CI machine (parallel
-# downloads, no bytecode compiled up front); pip does it if uv cannot (no wheel, other index).
+# uv installs the pinned set in ~30 s where pip takes ~60 s on the 2-core CI machine (parallel
+# downloads); pip does it if uv cannot (no wheel, other index). --compile-bytecode as pip does:
+# where Python writes no .pyc (PYTHONDONTWRITEBYTECODE=1, set on the CI-like machine) every
+# process would compile jax from source, `import dqjax` 4.6 s instead of 1.7 s.
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	( $(PY) -m pip install -q -c constraints.txt uv \
-	  && $(PY) -m uv pip install -q --python $(PY) -c constraints.txt -e ".[$(EXTRAS)]" ) \
+	  && $(PY) -m uv pip install -q --python $(PY) --compile-bytecode -c constraints.txt \
+	     -e ".[$(EXTRAS)]" ) \
 	  || $(PY) -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
