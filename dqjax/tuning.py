@@ -350,7 +350,7 @@ class TuneResult:
         history: one row per iteration: ``iteration``, ``objective`` (mini-batch), the gains,
             ``grad_norm``, ``seconds``.
         held_out: one row per gain set (``"initial"``, ``"tuned"``): objective and terms on the
-            held-out trials.
+            held-out trials (no rows after ``tune(..., held_out=0)``).
         n_rollouts: trial rollouts used by the optimisation (iterations × batch size; each one
             forward and backward).
         params: the final unconstrained parameters; opt_state: the optimiser state.
@@ -405,8 +405,10 @@ def tune(
     random screw goals, ``dqjax.trials.screw_goals``) with a key derived from ``seed`` and the
     iteration, evaluates the objective and its gradient, and takes an optimiser step (default
     ``optax.adam(learning_rate)`` on the log-gains). A fixed held-out set of ``held_out`` trials,
-    drawn from another key, compares the initial and the tuned gains at the end. Everything is
-    reproducible from ``seed``.
+    drawn from another key, compares the initial and the tuned gains at the end (``held_out=0``:
+    none, ``TuneResult.held_out`` is empty; for a caller that evaluates its own trials, it saves
+    compiling the objective for another batch size). The training draws do not depend on
+    ``held_out``. Everything is reproducible from ``seed``.
 
     Args:
         tunable: names of the gains to tune (default: the controller's gains except the bounds
@@ -428,6 +430,8 @@ def tune(
         sampler = screw_goals
     if iterations < 1 or batch_size < 1:
         raise InputError("iterations and batch_size must be >= 1")
+    if isinstance(held_out, bool) or not isinstance(held_out, (int, np.integer)) or held_out < 0:
+        raise InputError(f"held_out must be an integer >= 0 (0: no held-out set), got {held_out!r}")
     start = {**controller.default_gains, **dict(initial_gains or {})}
     if tunable is None:
         tunable = tuple(n for n in controller.gain_names if n not in BOUND_GAINS)
@@ -500,9 +504,10 @@ def tune(
     history = pd.DataFrame(rows)
 
     tuned = {**fixed, **{k: float(v) for k, v in to_gains(params).items()}}
-    q0_h, goal_h = _sample(sampler, chain, key_held, held_out)
-    held_rows = []
-    for label, g in (("initial", start), ("tuned", tuned)):
+    held_rows: list[dict[str, Any]] = []
+    for label, g in (("initial", start), ("tuned", tuned)) if held_out else ():
+        if not held_rows:
+            q0_h, goal_h = _sample(sampler, chain, key_held, held_out)
         p = {k: jnp.asarray(np.log(g[k]), dtype) for k in tunable}
         fixed_g = {k: v for k, v in g.items() if k not in tunable}
         total, terms = objective(
@@ -526,7 +531,9 @@ def tune(
         gains=tuned,
         initial_gains={k: float(v) for k, v in start.items()},
         history=history,
-        held_out=pd.DataFrame(held_rows),
+        held_out=pd.DataFrame(
+            held_rows or None, columns=None if held_rows else ["gains", "objective"]
+        ),
         n_rollouts=n_rollouts,
         params=params,
         opt_state=opt_state,

@@ -136,7 +136,7 @@ def main(argv=None) -> dict:
             iterations=iterations,
             batch_size=batch,
             learning_rate=0.1,
-            held_out=1,
+            held_out=0,  # the held-out trials below are this script's own
             seed=args.seed,
             progress=not args.no_progress,
             **common,

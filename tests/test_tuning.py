@@ -151,6 +151,9 @@ def test_parameters_stay_positive_and_reject_nonpositive():
 def test_unknown_tunable_name_is_rejected():
     with pytest.raises(ValueError, match="theta_mu"):
         tuning.tune(CHAIN, "proportional", tunable=("theta_mu",), sampler=_sampler, iterations=1)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="held_out must be an integer >= 0"):
+            tuning.tune(CHAIN, "proportional", sampler=_sampler, iterations=1, held_out=bad)
 
 
 def test_objective_terms_match_a_direct_computation():
@@ -206,7 +209,9 @@ def test_tuning_lowers_held_out_objective_and_is_reproducible():
     assert result.gains["k_r"] > 0.3 and result.gains["k_t"] > 0.3
     assert result.n_rollouts == 12 * N
     assert list(result.history["iteration"]) == list(range(12))
-    again = tuning.tune(CHAIN, "proportional", **kwargs)
+    # without a held-out set (no other program compiled): the same training draws and result
+    again = tuning.tune(CHAIN, "proportional", **{**kwargs, "held_out": 0})
+    assert len(again.held_out) == 0 and list(again.held_out.columns) == ["gains", "objective"]
     np.testing.assert_array_equal(
         result.history["objective"].to_numpy(), again.history["objective"].to_numpy()
     )
