@@ -504,36 +504,37 @@ def tune(
     history = pd.DataFrame(rows)
 
     tuned = {**fixed, **{k: float(v) for k, v in to_gains(params).items()}}
-    held_rows: list[dict[str, Any]] = []
-    for label, g in (("initial", start), ("tuned", tuned)) if held_out else ():
-        if not held_rows:
-            q0_h, goal_h = _sample(sampler, chain, key_held, held_out)
-        p = {k: jnp.asarray(np.log(g[k]), dtype) for k in tunable}
-        fixed_g = {k: v for k, v in g.items() if k not in tunable}
-        total, terms = objective(
-            p,
-            chain,
-            controller,
-            q0_h.astype(dtype),
-            goal_h.astype(dtype),
-            **{**common, "fixed_gains": fixed_g},
-            return_terms=True,
-        )
-        held_rows.append(
-            {
-                "gains": label,
-                "objective": float(total),
-                **{k: float(v) for k, v in terms.items()},
-                **{f"gain_{k}": float(v) for k, v in g.items()},
-            }
-        )
+    # the held-out table: one row per gain set; no rows (and nothing compiled) when held_out=0
+    held = pd.DataFrame(columns=["gains", "objective"])
+    if held_out:
+        q0_h, goal_h = _sample(sampler, chain, key_held, held_out)
+        held_rows = []
+        for label, g in (("initial", start), ("tuned", tuned)):
+            p = {k: jnp.asarray(np.log(g[k]), dtype) for k in tunable}
+            fixed_g = {k: v for k, v in g.items() if k not in tunable}
+            total, terms = objective(
+                p,
+                chain,
+                controller,
+                q0_h.astype(dtype),
+                goal_h.astype(dtype),
+                **{**common, "fixed_gains": fixed_g},
+                return_terms=True,
+            )
+            held_rows.append(
+                {
+                    "gains": label,
+                    "objective": float(total),
+                    **{k: float(v) for k, v in terms.items()},
+                    **{f"gain_{k}": float(v) for k, v in g.items()},
+                }
+            )
+        held = pd.DataFrame(held_rows)
     return TuneResult(
         gains=tuned,
         initial_gains={k: float(v) for k, v in start.items()},
         history=history,
-        held_out=pd.DataFrame(
-            held_rows or None, columns=None if held_rows else ["gains", "objective"]
-        ),
+        held_out=held,
         n_rollouts=n_rollouts,
         params=params,
         opt_state=opt_state,
