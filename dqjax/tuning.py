@@ -7,8 +7,9 @@ controller's gains is available. This module provides:
 - :class:`Objective`: weights of differentiable terms (time-weighted integrated error, terminal
   error, path deviation from the screw reference or the straight line, joint travel, penalties for
   exceeding the joint velocity limits or a twist bound);
-- :func:`objective`: its value over a batch of trials, by a rematerialised ``lax.scan`` (memory
-  ``O(steps/chunk + chunk)`` steps, not ``O(steps)``);
+- :func:`objective`: its value over a batch of trials, by a rematerialised ``lax.scan`` (every
+  step a checkpoint while the stored carries are small, else memory ``O(steps/chunk + chunk)``
+  steps, not ``O(steps)``);
 - :func:`tune`: Adam (optax) over mini-batches of random trials, with a log per iteration and a
   held-out comparison of tuned against initial gains;
 - :func:`grid_search`: the same objective on a grid of gains, for comparison.
@@ -287,7 +288,8 @@ def objective(
             ``"ideal"`` or ``"lag"``); numeric options (``tau``) are traced.
         solve: as for :func:`dqjax.rollout` (default: flange frame, variable damping).
         dt, steps: time step (s) and number of steps.
-        chunk: iterations per rematerialised chunk (default ``≈ √steps``).
+        chunk: iterations per rematerialised chunk (default: 1 while the stored carries take at
+            most ``dqjax.loop.rollout.REMAT_STEP_BYTES``, else ``≈ √steps``).
         weights: the :class:`Objective`.
         return_terms: also return the dict of per-term means.
         devices: the local devices the trials are sharded over (default: every local device;

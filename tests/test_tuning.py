@@ -92,14 +92,18 @@ def _value_and_grad(controller, plant, q0, goal, params, **settings):
 def test_gradient_matches_central_differences_float64(controller, gains, plant):
     q0, goal = _trials(jnp.float64)
     params = tuning.to_params({k: np.float64(v) for k, v in gains.items()})
-    value, grads = _value_and_grad(controller, plant, q0, goal, params)
+    # Small batches store the carry of every step (chunk 1, the automatic choice); the last case
+    # takes the chunked form that large batches get: 41 iterations in 7 chunks of 6, the last
+    # padded with iterations that must leave the carry unchanged.
+    settings = {"chunk": 6} if controller == CASES[-1][0] else {}
+    value, grads = _value_and_grad(controller, plant, q0, goal, params, **settings)
     assert np.isfinite(float(value)) and float(value) > 0
     if controller == CASES[0][0]:  # the objective alone is a second program (one law suffices)
         f = _loss(controller, plant, q0, goal)
         np.testing.assert_allclose(float(value), float(f(params)), rtol=1e-12)
 
     def f_value(p):  # the objective's value, from the gradient program already compiled
-        return float(_value_and_grad(controller, plant, q0, goal, p)[0])
+        return float(_value_and_grad(controller, plant, q0, goal, p, **settings)[0])
 
     h = 1e-5
     for name in params:

@@ -11,10 +11,10 @@ Gradients. ``jax.grad`` of any metric of :func:`rollout` with respect to the gai
 ``dt``, the damping, the lag's ``tau`` or a traced chain is supported (reverse mode only): the
 forward pass runs the fast program, and the backward pass differentiates the same scan in its
 differentiable configuration (``StepConfig.differentiable``: kinematics as a loop over joints, no
-CPU fusion boundaries) with the scan rematerialised in chunks of about ``√N`` steps
-(``jax.checkpoint``), so memory grows like ``√N`` and the compile stays small. The tuning
-objective (:func:`run_objective`) is that same differentiable scan with the objective's
-accumulators switched on.
+CPU fusion boundaries) with the scan rematerialised (``jax.checkpoint``): every step a checkpoint
+while the stored carries are small (:data:`REMAT_STEP_BYTES`), else chunks of about ``√N`` steps,
+so memory grows like ``√N``. The tuning objective (:func:`run_objective`) is that same
+differentiable scan with the objective's accumulators switched on.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ __all__ = [
     "run_objective",
     "split_plant_options",
     "remat_chunk",
+    "REMAT_STEP_BYTES",
     "as_solve",
     "TOLERANCE",
 ]
@@ -81,7 +82,7 @@ class _Static(NamedTuple):
     steps: int
     record_every: int | None
     unroll: int
-    chunk: int  # steps per rematerialised chunk (differentiable configuration)
+    chunk: int | None  # steps per rematerialised chunk (differentiable scan); None: automatic
     kernel: Pallas | None = None  # the fused Pallas kernel (None: the XLA scan)
 
 
@@ -95,17 +96,35 @@ def remat_chunk(iterations: int) -> int:
     return root
 
 
-def _scan(body, carry, length: int, static: _Static):
-    """``length`` iterations of ``body``; rematerialised in chunks in the differentiable
-    configuration (only chunk boundaries are stored for the backward pass).
+# The differentiable scan stores the carry of every step (one loop, each step a checkpoint) while
+# those copies take at most this many bytes, and chunks of ≈ √N steps beyond. Measured on the
+# 2-core CPU (gradient of the default loop, float32, 352 carry bytes per trial, docs/tuning.md):
+# every-step checkpoints compile in 60-85 % of the time of √N chunks and run as fast or faster up
+# to 64 trials × 2,000 steps (45 MB stored); at 256 × 2,000 (180 MB) they compile in the same time
+# and run 1.35x slower, the chunks' working set (22 MiB) being the one that fits the caches.
+REMAT_STEP_BYTES = 64 * 2**20
 
-    When ``chunk`` does not divide ``length``, the last chunk is padded with iterations that
-    leave the carry unchanged (``k ≥ length``), so the program holds one copy of the step (a
-    second scan body for the remainder would double the gradient's compile time)."""
+
+def _scan(body, carry, length: int, static: _Static):
+    """``length`` iterations of ``body``; rematerialised in the differentiable configuration.
+
+    ``static.chunk`` steps per checkpoint; ``None`` picks 1 (the carry of every step stored, one
+    loop) while ``length`` carries take at most :data:`REMAT_STEP_BYTES`, else ≈ ``√length``
+    (:func:`remat_chunk`: only chunk boundaries are stored, and a chunk's steps are recomputed in
+    the backward pass). When ``chunk`` does not divide ``length``, the last chunk is padded with
+    iterations that leave the carry unchanged (``k ≥ length``), so the program holds one copy of
+    the step (a second scan body for the remainder would double the gradient's compile time)."""
     if not static.cfg.differentiable:
         carry, _ = lax.scan(lambda c, _: (body(c), None), carry, None, length, unroll=static.unroll)
         return carry
-    chunk = max(1, min(static.chunk, length))
+    chunk = static.chunk
+    if chunk is None:
+        stored = length * sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry))
+        chunk = 1 if stored <= REMAT_STEP_BYTES else remat_chunk(length)
+    chunk = max(1, min(chunk, length))
+    if chunk == 1:  # chunks of one step, as one loop (a nested loop of length 1 compiles slower)
+        step = jax.checkpoint(body)
+        return lax.scan(lambda c, _: (step(c), None), carry, None, length)[0]
     n_chunks = -(-length // chunk)
     if n_chunks * chunk != length:
         unguarded = body
@@ -196,7 +215,7 @@ def _finish(cfg: StepConfig, loop, rec, n: int):
 def _differentiable(static: _Static) -> _Static:
     return static._replace(
         cfg=static.cfg._replace(differentiable=True),
-        chunk=remat_chunk(static.steps + 1),
+        chunk=None,  # automatic (_scan)
         kernel=None,  # gradients: always through the XLA path (the kernel has no VJP)
     )
 
@@ -546,7 +565,7 @@ def _prepare(
                 f"with kernel='pallas', record_every={record_every} must be a multiple of "
                 f"steps_per_kernel={kernel_opts.steps}"
             )
-    static = _Static(cfg, steps, record_every, unroll, remat_chunk(steps + 1), kernel_opts)
+    static = _Static(cfg, steps, record_every, unroll, None, kernel_opts)
     g_tol = defaults.GOAL_TOLERANCE if goal_tolerance is None else goal_tolerance
     numbers = (dt, tolerance[0], tolerance[1], damping, g_tol, solve.epsilon, solve.lambda2_max)
     scalars = tuple(jnp.asarray(x, dtype) for x in numbers)
@@ -779,8 +798,10 @@ def run_objective(
 
     Meant to be differentiated (``jax.grad`` / ``jax.value_and_grad`` of a function of the terms):
     it runs in the differentiable configuration, rematerialised in chunks of ``chunk`` steps
-    (default ≈ ``√steps``). Returns ``(metrics, terms)``, each a dict of ``(...)`` arrays; the
-    terms are those of :data:`dqjax.loop.objective.TERMS`.
+    (default: every step a checkpoint while the stored carries take at most
+    :data:`REMAT_STEP_BYTES`, else ≈ ``√steps``; ``chunk=1`` is the former). Returns
+    ``(metrics, terms)``, each a dict of ``(...)`` arrays; the terms are those of
+    :data:`dqjax.loop.objective.TERMS`.
     """
     prep = _prepare(
         model,
