@@ -47,7 +47,7 @@ from jaxtyping import ArrayLike, Float
 
 from dqjax import defaults, dq, quat
 from dqjax._numerics import cross, in_blocks, safe_norm
-from dqjax.errors import InputError
+from dqjax.errors import InputError, check_int
 
 __all__ = [
     "Trials",
@@ -499,7 +499,7 @@ def screw_goals(
         :class:`Trials` with ``kind="screw"``; ``info`` holds ``angle``, ``translation``,
         ``ik_pos_err``, ``ik_rot_err``, ``from_start``.
     """
-    n = _check_n(n)
+    n = check_int(n, "n")
     angle_range = _check_range("angle_range", angle_range)
     if angle_range[1] > np.pi:
         raise InputError(f"angle_range must lie within [0, π], got {angle_range}")
@@ -582,19 +582,13 @@ def screw_goals(
     )
 
 
-def _check_n(n) -> int:
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-        raise InputError(f"n must be a positive integer, got {n!r}")
-    return int(n)
-
-
 def configuration_goals(chain, key: Array, n: int, *, margin: float = 0.1, dtype=None) -> Trials:
     """``n`` trials from a random start to the flange pose of another random configuration.
 
     Both configurations are drawn uniformly in ``[lower + margin, upper − margin]``; the goal is
     reachable by construction (``q_goal`` reaches it), so every finite row is valid.
     """
-    n = _check_n(n)
+    n = check_int(n, "n")
     kin = _kin()
     dt = _dtype(dtype)
     k0, k1 = jax.random.split(key)

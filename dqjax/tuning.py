@@ -50,7 +50,7 @@ from jax import Array
 
 from dqjax import defaults
 from dqjax.controllers import Controller, get_controller
-from dqjax.errors import InputError, InputTypeError
+from dqjax.errors import InputError, InputTypeError, check_int
 from dqjax.loop import TERMS, Objective, run_objective, split_plant_options
 from dqjax.loop.rollout import as_solve
 
@@ -430,10 +430,9 @@ def tune(
         from dqjax.trials import screw_goals
 
         sampler = screw_goals
-    if iterations < 1 or batch_size < 1:
-        raise InputError("iterations and batch_size must be >= 1")
-    if isinstance(held_out, bool) or not isinstance(held_out, (int, np.integer)) or held_out < 0:
-        raise InputError(f"held_out must be an integer >= 0 (0: no held-out set), got {held_out!r}")
+    iterations = check_int(iterations, "iterations")
+    batch_size = check_int(batch_size, "batch_size")
+    held_out = check_int(held_out, "held_out", 0, note="0: no held-out set")
     start = {**controller.default_gains, **dict(initial_gains or {})}
     if tunable is None:
         tunable = tuple(n for n in controller.gain_names if n not in BOUND_GAINS)

@@ -35,22 +35,21 @@ if __package__ in (None, ""):  # run as a script: make `experiments` importable
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from dqjax.controllers import own_reference  # noqa: E402
 from experiments import _common  # noqa: E402
 
 NAME = "panda_limits"
-# the law's own reference: the screw for the coupled laws, the straight line for the decoupled one;
-# the RMS over the motion only (until the trial first enters the tolerance: horizon-free, math.md
-# §7)
+# the law's own reference (dqjax.controllers.own_reference: the screw for the coupled laws, the
+# straight line for the decoupled one); the RMS over the motion only (until the trial first enters
+# the tolerance: horizon-free, math.md §7)
 REFERENCE = {
-    "proportional": "rms_dev_screw_motion",
-    "bounded_ratio": "rms_dev_screw_motion",
-    "decoupled": "rms_dev_line_motion",
+    c: f"rms_dev_{own_reference(c)}_motion" for c in ("proportional", "bounded_ratio", "decoupled")
 }
 
 
 def _max_dev(ctrl: str) -> str:
     """The largest deviation from the law's own reference (the other horizon-free measure)."""
-    return "max_dev_line" if REFERENCE[ctrl].startswith("rms_dev_line") else "max_dev_screw"
+    return f"max_dev_{own_reference(ctrl)}"
 
 
 BOUNDS = {"theta_mu": 0.5, "d_mu": 0.1}  # the paper's bounds (rad/s, m/s)

@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dqjax import config, plotting, results, sweep  # noqa: E402
+from dqjax.controllers import own_reference  # noqa: E402
 from experiments import _common  # noqa: E402
 
 NAME = "statistical_sweep"
@@ -73,9 +74,8 @@ def main(argv=None) -> dict:
     table = res.table
     # the maximum deviation does not depend on how long a trial runs after it has converged
     # (the RMS over a fixed horizon shrinks with the gain only because convergence is faster)
-    own = np.where(
-        table["controller"] == "decoupled", table["max_dev_line"], table["max_dev_screw"]
-    )
+    line = table["controller"].map(own_reference) == "line"  # the law's own reference
+    own = np.where(line, table["max_dev_line"], table["max_dev_screw"])
     # the tied gain of each row: k_r = k_t, or k for the laws with one gain
     table = table.assign(max_dev_own=own, gain=table["k_r"].fillna(table["k"]))
     fig, ax = plt.subplots(figsize=(7.5, 4.2))

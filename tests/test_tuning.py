@@ -158,6 +158,9 @@ def test_unknown_tunable_name_is_rejected():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="held_out must be an integer >= 0"):
             tuning.tune(CHAIN, "proportional", sampler=_sampler, iterations=1, held_out=bad)
+    for name, bad in (("iterations", 0), ("iterations", 2.5), ("batch_size", True)):
+        with pytest.raises(ValueError, match=f"{name} must be a positive integer, got {bad!r}"):
+            tuning.tune(CHAIN, "proportional", sampler=_sampler, **{"iterations": 1, name: bad})
 
 
 def test_objective_terms_match_a_direct_computation():

@@ -32,7 +32,7 @@ from jaxtyping import ArrayLike, Float
 
 from dqjax import defaults, dq
 from dqjax.controllers import Controller, gain_table, gain_union, get_controller, validate_gains
-from dqjax.errors import InputError, InputTypeError
+from dqjax.errors import InputError, InputTypeError, check_int
 from dqjax.kinematics.chain import is_concrete
 from dqjax.kinematics.solve import Solve
 from dqjax.loop import accumulate as A
@@ -389,15 +389,6 @@ def _flat_gains(ctrls, merged, law, dtype, batch: tuple[int, ...]):
     return flat
 
 
-def _positive_int(value, name: str, allow_none: bool = False) -> int | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        extra = " or None" if allow_none else ""
-        raise InputError(f"{name} must be a positive integer{extra}, got {value!r}")
-    return int(value)
-
-
 def _concrete(x) -> np.ndarray | None:
     try:
         return np.asarray(x)
@@ -510,14 +501,13 @@ def _prepare(
     if sequence and goal.shape[-2] < 1:
         raise InputError(f"goal sequence must hold at least one goal, got shape {goal.shape}")
     goal_batch = goal.shape[:-2] if sequence else goal.shape[:-1]
-    steps = _positive_int(steps, "steps")
-    assert steps is not None
-    record_every = _positive_int(record_every, "record_every", allow_none=True)
+    steps = check_int(steps, "steps")
+    record_every = check_int(record_every, "record_every", allow_none=True)
     if record_every is not None and steps % record_every:
         raise InputError(f"record_every={record_every} must divide steps={steps}")
     if len(tolerance) != 2:
         raise InputError(f"tolerance must be (position m, rotation rad), got {tolerance!r}")
-    unroll = _positive_int(unroll, "unroll")
+    unroll = check_int(unroll, "unroll")
     if backend not in ("dq", "mjx"):
         raise InputError(f"backend must be 'dq' or 'mjx', got {backend!r}")
     dt_value = _concrete(dt)
@@ -825,7 +815,7 @@ def run_objective(
     )
     static = _differentiable(prep.static)
     if chunk is not None:
-        static = static._replace(chunk=int(_positive_int(chunk, "chunk") or 1))
+        static = static._replace(chunk=check_int(chunk, "chunk"))
     if is_concrete(model):
         metrics, terms = _objective_jit(model, *prep.args, static=static)
     else:
