@@ -116,6 +116,9 @@ def main(argv=None) -> dict:
                 run(plant, i + 1)
                 times[name].append(time.perf_counter() - t0)
                 cpu[name].append(time.process_time() - c0)
+        # the process's CPU time measures the work only where the work runs on the host's cores;
+        # on an accelerator it is the host thread's waiting (left out: None in the JSON)
+        on_cpu = jax.default_backend() == "cpu"
         ideal_ns = float(np.median(times["ideal"])) / n * 1e9
         ideal_cpu = float(np.median(cpu["ideal"])) / n * 1e9
         for name, t in times.items():
@@ -131,9 +134,9 @@ def main(argv=None) -> dict:
                     "plant_cost_ns": ns - ideal_ns,
                     "plant_share_of_step": (ns - ideal_ns) / ns,
                     # CPU time of the process (all cores): less sensitive to other processes
-                    "cpu_ns_per_trial_step": cpu_ns,
-                    "plant_cost_cpu_ns": cpu_ns - ideal_cpu,
-                    "plant_share_of_step_cpu": (cpu_ns - ideal_cpu) / cpu_ns,
+                    "cpu_ns_per_trial_step": cpu_ns if on_cpu else None,
+                    "plant_cost_cpu_ns": cpu_ns - ideal_cpu if on_cpu else None,
+                    "plant_share_of_step_cpu": (cpu_ns - ideal_cpu) / cpu_ns if on_cpu else None,
                 }
             )
     _common.print_table(
@@ -145,9 +148,15 @@ def main(argv=None) -> dict:
             ("trial_steps_per_s", "trial-steps/s", ".3e"),
             ("plant_cost_ns", "plant − ideal [ns]", ".1f"),
             ("plant_share_of_step", "share", ".3f"),
-            ("cpu_ns_per_trial_step", "CPU ns/trial-step", ".1f"),
-            ("plant_cost_cpu_ns", "plant − ideal [CPU ns]", ".1f"),
-            ("plant_share_of_step_cpu", "share (CPU)", ".3f"),
+            *(
+                [
+                    ("cpu_ns_per_trial_step", "CPU ns/trial-step", ".1f"),
+                    ("plant_cost_cpu_ns", "plant − ideal [CPU ns]", ".1f"),
+                    ("plant_share_of_step_cpu", "share (CPU)", ".3f"),
+                ]
+                if jax.default_backend() == "cpu"
+                else []
+            ),
         ],
     )
     payload = {
