@@ -247,7 +247,7 @@ def _resolve(
     params = {k: jnp.asarray(v, q0.dtype) for k, v in params.items()}
     plant_obj, plant_params = split_plant_options(chain, plant, dict(plant_options or {}))
     plant_params = {k: jnp.asarray(v, q0.dtype) for k, v in plant_params.items()}
-    chunk = int(chunk) if chunk else None
+    chunk = check_int(chunk, "chunk", allow_none=True)
     static = (controller, plant_obj, float(dt), int(steps), chunk, weights, backend, solve)
     return (params, fixed, chain, q0, goal, plant_params), static
 

@@ -161,6 +161,11 @@ def test_unknown_tunable_name_is_rejected():
     for name, bad in (("iterations", 0), ("iterations", 2.5), ("batch_size", True)):
         with pytest.raises(ValueError, match=f"{name} must be a positive integer, got {bad!r}"):
             tuning.tune(CHAIN, "proportional", sampler=_sampler, **{"iterations": 1, name: bad})
+    q0, goal = _trials(jnp.float64)
+    params = tuning.to_params({"k_r": 1.0, "k_t": 1.0})
+    for bad in (0, 2.5):  # chunk: steps per rematerialised chunk, or None (automatic)
+        with pytest.raises(ValueError, match="chunk must be a positive integer or None"):
+            tuning.objective(params, CHAIN, "proportional", q0, goal, steps=STEPS, chunk=bad)
 
 
 def test_objective_terms_match_a_direct_computation():
