@@ -97,6 +97,9 @@ def main(argv=None) -> dict:
         variants["panda-baseline"] = _baseline(args.baseline_plants, chain)
     q0, goal = _trials(chain, args.batch, jnp.float32)
     n = args.batch * (args.steps + 1)
+    # the process's CPU time measures the work only where the work runs on the host's cores; on
+    # an accelerator it is the host thread's waiting (left out: None in the JSON)
+    on_cpu = jax.default_backend() == "cpu"
     rows = []
     for ctrl in args.controllers:
 
@@ -116,9 +119,6 @@ def main(argv=None) -> dict:
                 run(plant, i + 1)
                 times[name].append(time.perf_counter() - t0)
                 cpu[name].append(time.process_time() - c0)
-        # the process's CPU time measures the work only where the work runs on the host's cores;
-        # on an accelerator it is the host thread's waiting (left out: None in the JSON)
-        on_cpu = jax.default_backend() == "cpu"
         ideal_ns = float(np.median(times["ideal"])) / n * 1e9
         ideal_cpu = float(np.median(cpu["ideal"])) / n * 1e9
         for name, t in times.items():
@@ -154,7 +154,7 @@ def main(argv=None) -> dict:
                     ("plant_cost_cpu_ns", "plant − ideal [CPU ns]", ".1f"),
                     ("plant_share_of_step_cpu", "share (CPU)", ".3f"),
                 ]
-                if jax.default_backend() == "cpu"
+                if on_cpu
                 else []
             ),
         ],

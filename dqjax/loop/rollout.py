@@ -813,9 +813,9 @@ def run_objective(
         fusion_boundaries=False,
         solve=solve,
     )
-    static = _differentiable(prep.static)
-    if chunk is not None:
-        static = static._replace(chunk=check_int(chunk, "chunk"))
+    static = _differentiable(prep.static)._replace(
+        chunk=check_int(chunk, "chunk", allow_none=True)  # None: automatic (_scan)
+    )
     if is_concrete(model):
         metrics, terms = _objective_jit(model, *prep.args, static=static)
     else:
