@@ -27,6 +27,7 @@ __all__ = [
     "parse_args",
     "Recorded",
     "record",
+    "record_runs",
     "screw_path",
     "line_path",
     "write_json",
@@ -128,6 +129,52 @@ def record(
         error_norm=np.asarray(err.screw),
         metrics={k: np.asarray(v) for k, v in res.metrics.items()},
     )
+
+
+def record_runs(
+    chain, runs: Mapping[str, tuple[str, Mapping[str, float]]], q0, goal, **kwargs
+) -> dict[str, Recorded]:
+    """:func:`record` of several ``label: (controller, gains)`` runs from one trial ``q0 (n,)``,
+    ``goal (8,)`` (or a goal sequence ``(K, 8)``), as one batch of rows with ``controller_index``:
+    one compiled program for all of them instead of one per law. A row's numbers are those of its
+    law run alone, to float rounding (tests/test_controllers_as_data.py).
+
+    ``kwargs`` are :func:`record`'s (``duration``, ``samples``, ``plant``, ``solve``, ...). A gain
+    that only some runs name is given to the others too (their laws do not read it; the rollout
+    refuses a gain that no law of the batch reads).
+    """
+    q0, goal = jnp.asarray(q0), jnp.asarray(goal)
+    if q0.ndim != 1:
+        raise ValueError(f"record_runs takes one trial: q0 must be (n,), got shape {q0.shape}")
+    labels = list(runs)
+    laws = tuple(dict.fromkeys(ctrl for ctrl, _ in runs.values()))
+    names = list(dict.fromkeys(k for _, g in runs.values() for k in g))
+    fill = {k: next(g[k] for _, g in runs.values() if k in g) for k in names}
+    gains = {k: np.asarray([runs[lb][1].get(k, fill[k]) for lb in labels]) for k in names}
+    index = np.asarray([laws.index(runs[lb][0]) for lb in labels])
+    n_runs = len(labels)
+    rec = record(
+        chain,
+        laws,
+        {k: jnp.asarray(v, q0.dtype) for k, v in gains.items()},
+        jnp.broadcast_to(q0, (n_runs, *q0.shape)),
+        jnp.broadcast_to(goal, (n_runs, *goal.shape)),
+        controller_index=index,
+        **kwargs,
+    )
+    return {
+        lb: Recorded(
+            t=rec.t,
+            q=rec.q[i],
+            pose=rec.pose[i],
+            p=rec.p[i],
+            pos_err=rec.pos_err[i],
+            rot_err=rec.rot_err[i],
+            error_norm=rec.error_norm[i],
+            metrics={k: v[i] for k, v in rec.metrics.items()},
+        )
+        for i, lb in enumerate(labels)
+    }
 
 
 def screw_path(pose0, goal, n: int = 200) -> np.ndarray:

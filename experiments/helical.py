@@ -56,14 +56,15 @@ def main(argv=None) -> dict:
     pose0 = forward_kinematics(chain, q0)
     duration = 2.0 if args.quick else 10.0
     samples = 97 if args.quick else 500
-    recs, rows = {}, []
+    # the three laws as one batch (one compiled program), and the same with a 1000× smaller
+    # damping of the pseudo-inverse (eq. 41; the same program)
+    recs = _common.record_runs(chain, RUNS, q0, goal, duration=duration, samples=samples)
+    lows = _common.record_runs(
+        chain, RUNS, q0, goal, duration=duration, samples=samples, damping=1e-6
+    )
+    rows = []
     for label, (ctrl, gains) in RUNS.items():
-        rec = _common.record(chain, ctrl, gains, q0, goal, duration=duration, samples=samples)
-        recs[label] = rec
-        # the same with a 1000× smaller damping of the pseudo-inverse (eq. 41; no recompile)
-        low = _common.record(
-            chain, ctrl, gains, q0, goal, duration=duration, samples=samples, damping=1e-6
-        )
+        rec, low = recs[label], lows[label]
         rows.append(
             {
                 "run": label,

@@ -325,13 +325,12 @@ def main(argv=None) -> dict:
     pose0 = forward_kinematics(chain, q0)
     duration = 2.0 if args.quick else 60.0
     samples = 97 if args.quick else 600
-    recs, rows = {}, []
-    for label, (ctrl, gains) in RUNS.items():
-        rec = _common.record(chain, ctrl, gains, q0, goal, duration=duration, samples=samples)
-        recs[label] = rec
-        rows.append(
-            {"run": label, "controller": ctrl, **gains, **_common.scalar_metrics(rec.metrics)}
-        )
+    # the four laws as one batch: one compiled program
+    recs = _common.record_runs(chain, RUNS, q0, goal, duration=duration, samples=samples)
+    rows = [
+        {"run": label, "controller": ctrl, **gains, **_common.scalar_metrics(recs[label].metrics)}
+        for label, (ctrl, gains) in RUNS.items()
+    ]
     table = pd.DataFrame(rows)
     _common.write_csv(args.out, "metrics.csv", table)
 

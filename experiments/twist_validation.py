@@ -62,21 +62,25 @@ def main(argv=None) -> dict:
     rows = []
     for task, (q0, goal) in tasks(chain, jnp.float64).items():
         pose0 = forward_kinematics(chain, q0)
+        # both laws as one batch (one compiled program for both tasks), and the same runs with
+        # a 1000× smaller damping z of the pseudo-inverse (eq. 41): how much of the deviation
+        # from the reference paths is due to the damping (the same program)
+        laws = {ctrl: (ctrl, GAINS) for ctrl in CONTROLLERS}
+        recs = _common.record_runs(chain, laws, q0, goal, duration=duration, samples=samples)
+        lows = _common.record_runs(
+            chain, laws, q0, goal, duration=duration, samples=samples, damping=1e-6
+        )
         for ctrl in CONTROLLERS:
-            rec = _common.record(chain, ctrl, GAINS, q0, goal, duration=duration, samples=samples)
-            runs[task, ctrl] = rec
-            m = _common.scalar_metrics(rec.metrics)
-            rows.append({"task": task, "controller": ctrl, **GAINS, **m})
-        # the same runs with a 1000× smaller damping z of the pseudo-inverse (eq. 41): how much
-        # of the deviation from the reference paths is due to the damping (no recompile)
-        for ctrl in CONTROLLERS:
-            low = _common.record(
-                chain, ctrl, GAINS, q0, goal, duration=duration, samples=samples, damping=1e-6
-            )
-            rows[-2 if ctrl == "proportional" else -1].update(
+            runs[task, ctrl] = recs[ctrl]
+            m = _common.scalar_metrics(recs[ctrl].metrics)
+            rows.append(
                 {
-                    "max_dev_screw_z1e-6": float(low.metrics["max_dev_screw"]),
-                    "max_dev_line_z1e-6": float(low.metrics["max_dev_line"]),
+                    "task": task,
+                    "controller": ctrl,
+                    **GAINS,
+                    **m,
+                    "max_dev_screw_z1e-6": float(lows[ctrl].metrics["max_dev_screw"]),
+                    "max_dev_line_z1e-6": float(lows[ctrl].metrics["max_dev_line"]),
                 }
             )
         runs[task, "screw"] = _common.screw_path(pose0, goal)

@@ -96,19 +96,13 @@ def one_process(tmp_path_factory, cache):
     return pd.read_parquet(out / "results.parquet")
 
 
-def test_two_processes_merge_the_table_of_one(tmp_path, cache, one_process):
-    out = tmp_path / "two"
-    logs = _finish(_processes(out, cache))
-    assert "process 1 of 2 wrote 2 chunk(s)" in logs[1]
-    merged = pd.read_parquet(out / "results.parquet")
-    pd.testing.assert_frame_equal(merged, one_process)
-    assert sorted(p.name for p in (out / "chunks").iterdir()) == [
-        f"chunk-{i:05d}.parquet" for i in range(4)
-    ]
-    assert json.loads((out / "COMPLETE").read_text())["rows"] == 40
-
-
-def test_a_killed_process_resumes_without_loss_or_duplicates(tmp_path, cache, one_process):
+def test_a_killed_process_resumes_and_process_0_merges_the_table_of_one(
+    tmp_path, cache, one_process
+):
+    """Two processes, process 1 killed after its first chunk (process 0 with it: the job ends);
+    restarted with ``--resume``, they compute only what is missing and process 0 merges the same
+    table as one process, with no row lost or duplicated. (One test for both: each two-process
+    run is two compilations' worth of CPU time.)"""
     out = tmp_path / "killed"
     gate = tmp_path / "gate"
     procs = _processes(out, cache, gates=(None, gate))
@@ -125,11 +119,14 @@ def test_a_killed_process_resumes_without_loss_or_duplicates(tmp_path, cache, on
     assert not (out / "COMPLETE").exists()
     logs = _finish(_processes(out, cache, extra=["--resume"]))
     assert "resuming: 1 of this process's 2 chunks" in logs[1]
+    assert "process 1 of 2 wrote 2 chunk(s)" in logs[1]
     for name, mtime in kept.items():  # nothing on disk was computed again
         assert (chunks / name).stat().st_mtime_ns == mtime, name
+    assert sorted(p.name for p in chunks.iterdir()) == [f"chunk-{i:05d}.parquet" for i in range(4)]
     merged = pd.read_parquet(out / "results.parquet")
     assert not merged.duplicated(["trial", "setting_index"]).any()
     pd.testing.assert_frame_equal(merged, one_process)
+    assert json.loads((out / "COMPLETE").read_text())["rows"] == 40
 
 
 _SHARDED = textwrap.dedent(
