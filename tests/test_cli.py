@@ -212,14 +212,18 @@ def test_sweep_equals_evaluate(full_run):
         k: v for k, v in stored.items() if k in config.FIELDS and k not in config.NON_IDENTITY
     }
     chain = sweep.robot_chain(cfg)
+    settings = sweep.controller_settings(cfg)
     res = results.evaluate(
         chain,
         sweep.sample_trials(cfg, chain),
-        settings=sweep.controller_settings(cfg),
+        settings=settings,
         plant=cfg.plant,
         dt=cfg.dt,
         steps=cfg.steps,
-        chunk_size=cfg.chunk_size,
+        # the sweep's batches (a chunk's trials × settings rows): its compiled program, read
+        # back from the suite's compilation cache (chunking does not change a trial's numbers:
+        # tests/test_results.py)
+        chunk_size=min(cfg.chunk_size, cfg.trials) * len(settings),
         pad=True,
         seed=cfg.seed,
         tolerance=(cfg.pos_tol, cfg.rot_tol),

@@ -251,11 +251,14 @@ def test_ratio_bound_keeps_the_proportional_path_on_the_ideal_plant():
     faster proportional law's path differs by up to 2e-5 m, at 3 kHz by well under 1e-5 m)."""
     q0, goal = _trials(jnp.float64, n=8, seed=3)
     kw = dict(dt=1 / 3000, steps=24000, damping=1e-3)  # 8 s: the bounded law arrives too
-    gains = {"k_r": 2.0, "k_t": 2.0}
-    prop = dqjax.rollout(CHAIN, "proportional", gains, q0, goal, **kw).metrics
-    ratio = dqjax.rollout(
-        CHAIN, "bounded_ratio", {**gains, "theta_mu": 0.5, "d_mu": 0.1}, q0, goal, **kw
-    ).metrics
+    gains = {"k_r": 2.0, "k_t": 2.0, "theta_mu": 0.5, "d_mu": 0.1}
+    # both laws as one mixed batch (one program; rows 0-7 proportional, 8-15 bounded_ratio)
+    both = dqjax.rollout(
+        CHAIN, ("proportional", "bounded_ratio"), gains, jnp.tile(q0, (2, 1)),
+        jnp.tile(goal, (2, 1)), controller_index=np.repeat([0, 1], 8), **kw,
+    ).metrics  # fmt: skip
+    prop = {k: np.asarray(v)[:8] for k, v in both.items()}
+    ratio = {k: np.asarray(v)[8:] for k, v in both.items()}
     assert np.asarray(prop["converged"]).all() and np.asarray(ratio["converged"]).all()
     assert (np.asarray(ratio["t_converge"]) >= np.asarray(prop["t_converge"])).all()
     for name in ("max_dev_screw", "max_dev_line"):

@@ -221,29 +221,22 @@ def test_evaluate_in_worker_processes_gives_the_same_table(chain, small_trials, 
 
 
 def test_evaluate_from_seed_and_plants(chain):
-    a = results.evaluate(
-        chain,
-        3,
-        controllers=("proportional",),
-        steps=50,
-        seed=3,
-        chunk_size=3,
-        plant=["ideal", ("lag", {"tau": 0.03})],
-    )
-    b = results.evaluate(
-        chain,
-        3,
-        controllers=("proportional",),
-        steps=50,
-        seed=3,
-        chunk_size=3,
-        plant=["ideal", ("lag", {"tau": 0.03})],
-    )
+    def run(seed):  # the same programs for every seed
+        return results.evaluate(
+            chain,
+            3,
+            controllers=("proportional",),
+            steps=50,
+            seed=seed,
+            chunk_size=3,
+            plant=["ideal", ("lag", {"tau": 0.03})],
+        )
+
+    a, b, c = run(3), run(3), run(4)
     pd.testing.assert_frame_equal(a.table, b.table)
     assert set(a.table["plant"]) == {"ideal", "lag"}
     assert set(a.table["plant_tau"]) == {0.0, 0.03}
-    c = results.evaluate(chain, 3, controllers=("proportional",), steps=50, seed=4, chunk_size=3)
-    assert not np.allclose(c.table["q0_1"], a.table["q0_1"][:3])
+    assert not np.allclose(c.table["q0_1"], a.table["q0_1"])
     with pytest.raises(TypeError, match="trials"):
         results.evaluate(chain, "abc")
 

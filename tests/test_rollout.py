@@ -287,12 +287,41 @@ def test_new_gain_values_do_not_recompile(chain, trials64, prop64):
     assert _m(r, "t_converge", 0) > _m(prop64, "t_converge", 0)
 
 
-@pytest.mark.parametrize("controller", ["bounded", "bounded_ratio", "bounded_ratio_origin"])
-def test_bounded_laws_respect_bounds(chain, trials64, controller):
-    q0, goal = trials64
+BOUNDED = ("bounded", "bounded_ratio", "bounded_ratio_origin")
+
+
+@pytest.fixture(scope="module")
+def bounded_runs(chain, trials64):
+    """The three bounded laws and ``leaky`` (the proportional law given theta_mu/d_mu gains,
+    which it ignores) on the first five trials, as one mixed batch (one compiled program; a row's
+    numbers are those of its law alone, tests/test_controllers_as_data.py)."""
+    from types import SimpleNamespace
+
+    from dqjax.controllers import Controller, proportional
+
+    leaky = Controller(
+        name="leaky",
+        law=proportional,
+        jacobian="spatial",
+        default_gains={"k_r": 1.0, "k_t": 1.0, "theta_mu": 0.1, "d_mu": 0.1},
+        gain_names=("k_r", "k_t", "theta_mu", "d_mu"),
+    )
+    laws = (*BOUNDED, leaky)
+    q0, goal = (jnp.tile(x[:5], (len(laws), 1)) for x in trials64)
+    gains = {"k_r": 5.0, "k_t": 5.0, "theta_mu": 0.3, "d_mu": 0.05}
+    r = rollout(chain, laws, gains, q0, goal, dt=DT, steps=600, damping=DAMPING,
+                controller_index=np.repeat(np.arange(len(laws)), 5))  # fmt: skip
+    rows = {k: np.asarray(v).reshape(len(laws), 5) for k, v in r.metrics.items()}
+    names = (*BOUNDED, "leaky")
+    return {
+        c: SimpleNamespace(metrics={k: v[i] for k, v in rows.items()}) for i, c in enumerate(names)
+    }
+
+
+@pytest.mark.parametrize("controller", BOUNDED)
+def test_bounded_laws_respect_bounds(bounded_runs, controller):
     theta_mu, d_mu = 0.3, 0.05
-    gains = {"k_r": 5.0, "k_t": 5.0, "theta_mu": theta_mu, "d_mu": d_mu}
-    r = rollout(chain, controller, gains, q0[:5], goal[:5], dt=DT, steps=600, damping=DAMPING)
+    r = bounded_runs[controller]
     assert (_m(r, "bound_violations") == 0).all()
     assert (_m(r, "peak_omega") <= theta_mu * (1 + 1e-9)).all()
     assert (_m(r, "peak_v_axial") <= d_mu * (1 + 1e-9)).all()
@@ -307,20 +336,9 @@ def test_bounded_laws_respect_bounds(chain, trials64, controller):
     assert active[0] > 0.99
 
 
-def test_bound_violations_are_counted(chain, trials64):
+def test_bound_violations_are_counted(bounded_runs):
     """A law that ignores its bounds (the proportional law with theta_mu/d_mu gains) is caught."""
-    from dqjax.controllers import Controller, proportional
-
-    leaky = Controller(
-        name="leaky",
-        law=proportional,
-        jacobian="spatial",
-        default_gains={"k_r": 1.0, "k_t": 1.0, "theta_mu": 0.1, "d_mu": 0.1},
-        gain_names=("k_r", "k_t", "theta_mu", "d_mu"),
-    )
-    q0, goal = trials64
-    gains = {"k_r": 5.0, "k_t": 5.0, "theta_mu": 0.3, "d_mu": 0.05}
-    r = rollout(chain, leaky, gains, q0[:5], goal[:5], dt=DT, steps=600, damping=DAMPING)
+    r = bounded_runs["leaky"]
     v = _m(r, "bound_violations")
     assert v[0] > 0 and (v <= 600).all()
     assert v[2] == 0  # goal = start: no command at all
