@@ -75,6 +75,19 @@ class Recorded:
     error_norm: np.ndarray
     metrics: dict[str, np.ndarray]
 
+    def rows(self, index) -> Recorded:
+        """The trials ``index`` (an integer, a slice or an index array into the batch axes)."""
+        return Recorded(
+            t=self.t,
+            q=self.q[index],
+            pose=self.pose[index],
+            p=self.p[index],
+            pos_err=self.pos_err[index],
+            rot_err=self.rot_err[index],
+            error_norm=self.error_norm[index],
+            metrics={k: v[index] for k, v in self.metrics.items()},
+        )
+
 
 def record(
     chain,
@@ -162,19 +175,7 @@ def record_runs(
         controller_index=index,
         **kwargs,
     )
-    return {
-        lb: Recorded(
-            t=rec.t,
-            q=rec.q[i],
-            pose=rec.pose[i],
-            p=rec.p[i],
-            pos_err=rec.pos_err[i],
-            rot_err=rec.rot_err[i],
-            error_norm=rec.error_norm[i],
-            metrics={k: v[i] for k, v in rec.metrics.items()},
-        )
-        for i, lb in enumerate(labels)
-    }
+    return {lb: rec.rows(i) for i, lb in enumerate(labels)}
 
 
 def screw_path(pose0, goal, n: int = 200) -> np.ndarray:

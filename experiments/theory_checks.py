@@ -142,20 +142,6 @@ def _pad(arrays, size):
     return out
 
 
-def _rows(rec, sl):
-    """The trials ``sl`` of a :class:`_common.Recorded`."""
-    return _common.Recorded(
-        t=rec.t,
-        q=rec.q[sl],
-        pose=rec.pose[sl],
-        p=rec.p[sl],
-        pos_err=rec.pos_err[sl],
-        rot_err=rec.rot_err[sl],
-        error_norm=rec.error_norm[sl],
-        metrics={k: v[sl] for k, v in rec.metrics.items()},
-    )
-
-
 def _screw_series(pose, goal):
     """θ_e(t), d_e(t) of recorded poses ``(B, T, 8)`` to goals ``(B, 8)``."""
     import jax.numpy as jnp
@@ -440,7 +426,7 @@ def main(argv=None) -> dict:
             damping=z,
             goal_tolerance=goal_tol,
         )
-        return rec, _rows(rec, slice(n, n + ns))
+        return rec, rec.rows(slice(n, n + ns))
 
     n2 = len(seqs2)
     one = np.ones(n2)
@@ -554,8 +540,8 @@ def main(argv=None) -> dict:
         for z in (LOW_Z, PAPER_Z)
     }
     rec_p = {LOW_Z: prop_low, PAPER_Z: prop_paper}
-    rec_d = {z: _rows(r, slice(0, ns + n5)) for z, r in rec_fam.items()}
-    rec_pr = _rows(rec_fam[LOW_Z], slice(ns + n5, ns + 2 * n5))
+    rec_d = {z: r.rows(slice(0, ns + n5)) for z, r in rec_fam.items()}
+    rec_pr = rec_fam[LOW_Z].rows(slice(ns + n5, ns + 2 * n5))
     if not quick:  # the corrected member is the shipped "decoupled" law: same paths
         shipped = _common.record(
             chain,
