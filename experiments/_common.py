@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from dqjax import defaults, dq, metrics
+from dqjax.controllers import gain_table
 from dqjax.kinematics.solve import PAPER_SOLVE
 from dqjax.loop import rollout
 
@@ -153,18 +154,27 @@ def record_runs(
     law run alone, to float rounding (tests/test_controllers_as_data.py).
 
     ``kwargs`` are :func:`record`'s (``duration``, ``samples``, ``plant``, ``solve``, ...). A gain
-    that only some runs name is given to the others too (their laws do not read it; the rollout
-    refuses a gain that no law of the batch reads).
+    that a run does not name takes its law's default, as in a run alone
+    (:func:`dqjax.controllers.gain_table`; a gain its law does not read is ignored); a gain that
+    no law of the batch reads is refused by the rollout.
     """
     q0, goal = jnp.asarray(q0), jnp.asarray(goal)
     if q0.ndim != 1:
         raise ValueError(f"record_runs takes one trial: q0 must be (n,), got shape {q0.shape}")
     labels = list(runs)
     laws = tuple(dict.fromkeys(ctrl for ctrl, _ in runs.values()))
-    names = list(dict.fromkeys(k for _, g in runs.values() for k in g))
-    fill = {k: next(g[k] for _, g in runs.values() if k in g) for k in names}
-    gains = {k: np.asarray([runs[lb][1].get(k, fill[k]) for lb in labels]) for k in names}
     index = np.asarray([laws.index(runs[lb][0]) for lb in labels])
+    defaults = gain_table(laws)
+    names = dict.fromkeys([*defaults, *(k for _, g in runs.values() for k in g)])
+    gains = {
+        k: np.asarray(
+            [
+                runs[lb][1].get(k, defaults[k][i] if k in defaults else np.nan)
+                for lb, i in zip(labels, index, strict=True)
+            ]
+        )  # fmt: skip
+        for k in names
+    }
     n_runs = len(labels)
     rec = record(
         chain,
