@@ -3,6 +3,8 @@
 # plant, the fused kernel against the XLA path and the sweeps; PARTS picks (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
+# ROOFLINE_T: the roofline steps' limit in seconds (default 150; the decoupled law's default loop
+# needs more, its Triton compile being most of it).
 set -u
 SITE=$(mktemp -d)
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -32,7 +34,7 @@ has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs c
   --out "$OUT/sweep_paper_gpu.json"
 has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
   --out "$OUT/sweep_million_gpu.json"
-has roofline && run 150 benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
-has rooflinedec && run 150 benchmarks/roofline.py --loops paper default --controllers decoupled \
+has roofline && run "${ROOFLINE_T:-150}" benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
+has rooflinedec && run "${ROOFLINE_T:-150}" benchmarks/roofline.py --loops paper default --controllers decoupled \
   --out "$OUT/roofline_gpu_decoupled.json"
 date -u

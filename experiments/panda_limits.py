@@ -60,66 +60,93 @@ def _extra(parser) -> None:
     parser.add_argument("--check-trials", type=int, default=None, help="recorded subset (64)")
 
 
-def _gains(ctrl: str, k, dtype):
+def _gains(ctrls, k, dtype):
+    """The gains of a batch of the laws ``ctrls``: ``k_r = k_t = k``, and the paper's bounds if
+    the bounded law is one of them (the other laws ignore them)."""
     import jax.numpy as jnp
 
     k = jnp.asarray(k, dtype)
     g = {"k_r": k, "k_t": k}
-    if ctrl == "bounded_ratio":
+    if "bounded_ratio" in ctrls:
         g.update({n: jnp.asarray(v, dtype) for n, v in BOUNDS.items()})
     return g
 
 
-def _run(chain, ctrl, ks, q0, goal, steps, **kwargs):
-    """One rollout of every gain in ``ks`` × every trial (gains broadcast as ``(G, 1)``)."""
+def _run(chain, ctrls, ks, q0, goal, steps, **kwargs) -> dict[str, dict[str, np.ndarray]]:
+    """One rollout of every law in ``ctrls`` × every gain in ``ks`` × every trial, as one mixed
+    batch ``(C, G, trials)`` (``controller_index``: one compiled program for all the laws; a row's
+    numbers are those of its law run alone, to float rounding); ``{ctrl: {metric: (G, trials)}}``.
+    """
     import jax.numpy as jnp
 
     from dqjax import rollout
 
-    G = len(ks)
+    C, G = len(ctrls), len(ks)
     dtype = q0.dtype
     res = rollout(
         chain,
-        ctrl,
-        _gains(ctrl, np.asarray(ks)[:, None], dtype),
-        jnp.broadcast_to(q0, (G, *q0.shape)),
-        jnp.broadcast_to(goal, (G, *goal.shape)),
+        tuple(ctrls),
+        _gains(ctrls, np.asarray(ks)[None, :, None], dtype),
+        jnp.broadcast_to(q0, (C, G, *q0.shape)),
+        jnp.broadcast_to(goal, (C, G, *goal.shape)),
         steps=steps,
+        controller_index=np.arange(C)[:, None, None],
         **kwargs,
     )
-    return {k: np.asarray(v) for k, v in res.metrics.items()}
+    metrics = {k: np.asarray(v) for k, v in res.metrics.items()}
+    return {c: {k: v[i] for k, v in metrics.items()} for i, c in enumerate(ctrls)}
 
 
-def solve_table(chain, q0, goal, steps, quick=False) -> pd.DataFrame:
-    from dqjax.kinematics.solve import PAPER_SOLVE, Solve
+SOLVE_LAWS = ("proportional", "decoupled")
+"""The laws of the solve table (the coupled law on its screw, the decoupled one on its line)."""
+
+
+def solve_rows(label: str, runs: dict, g: int = 0) -> list[dict]:
+    """The solve table's rows of the :data:`SOLVE_LAWS` runs (ideal plant) at gain index ``g``."""
+    rows = []
+    for ctrl in SOLVE_LAWS:
+        m = runs[ctrl]
+        dev = m[REFERENCE[ctrl]][g] * 1e3
+        rows.append(
+            {
+                "solve": label,
+                "controller": ctrl,
+                "reference": REFERENCE[ctrl].split("_")[2],
+                "median_rms_dev_mm": float(np.median(dev)),
+                "p90_rms_dev_mm": float(np.percentile(dev, 90)),
+                "median_max_dev_mm": float(np.median(m[_max_dev(ctrl)][g]) * 1e3),
+                "diverged": int(m["diverged"][g].sum()),
+                "converged": float(m["converged"][g].mean()),
+            }
+        )
+    return rows
+
+
+def limits_runs(chain, q0, goal, steps, ks, controllers) -> dict[str, dict]:
+    """Every law × gain on the ideal and the ``"panda"`` plant with the default solve: one
+    program per plant."""
+    return {p: _run(chain, controllers, ks, q0, goal, steps, plant=p) for p in ("ideal", "panda")}
+
+
+def solve_table(chain, q0, goal, steps, ideal_runs: dict, ks, quick=False) -> pd.DataFrame:
+    """The paper's solve against the default one (k = 1, ideal plant); the default solve's rows
+    are those of the limits table's ideal-plant run (``ideal_runs``, the same trials and law)."""
+    from dqjax.kinematics.solve import PAPER_SOLVE
 
     rows = []
-    solves = [("paper (J_s, z = 1e-3)", PAPER_SOLVE), ("default (flange, variable)", Solve())]
-    for label, solve in solves[1:] if quick else solves:
-        for ctrl in ("proportional", "decoupled"):
-            m = _run(chain, ctrl, [1.0], q0, goal, steps, plant="ideal", solve=solve)
-            dev = m[REFERENCE[ctrl]][0] * 1e3
-            rows.append(
-                {
-                    "solve": label,
-                    "controller": ctrl,
-                    "reference": REFERENCE[ctrl].split("_")[2],
-                    "median_rms_dev_mm": float(np.median(dev)),
-                    "p90_rms_dev_mm": float(np.percentile(dev, 90)),
-                    "median_max_dev_mm": float(np.median(m[_max_dev(ctrl)][0]) * 1e3),
-                    "diverged": int(m["diverged"][0].sum()),
-                    "converged": float(m["converged"][0].mean()),
-                }
-            )
+    if not quick:
+        paper = _run(chain, SOLVE_LAWS, [1.0], q0, goal, steps, plant="ideal", solve=PAPER_SOLVE)
+        rows += solve_rows("paper (J_s, z = 1e-3)", paper)
+    rows += solve_rows("default (flange, variable)", ideal_runs, g=list(ks).index(1.0))
     return pd.DataFrame(rows)
 
 
-def limits_table(chain, q0, goal, steps, ks, controllers) -> pd.DataFrame:
+def limits_table(runs: dict, steps, ks, controllers) -> pd.DataFrame:
     rows = []
     horizon = steps * _common.DT
     for ctrl in controllers:
         for plant in ("ideal", "panda"):
-            m = _run(chain, ctrl, ks, q0, goal, steps, plant=plant)
+            m = runs[plant][ctrl]
             for g, k in enumerate(ks):
                 conv = m["converged"][g]
                 t = np.where(conv, m["t_converge"][g], horizon)
@@ -156,29 +183,34 @@ def _over(x, limit, rows) -> int:
 
 
 def check_table(chain, q0, goal, steps, k, controllers, modes) -> pd.DataFrame:
-    """Limits checked on trajectories recorded at every step (float64)."""
+    """Limits checked on trajectories recorded at every step (float64); the laws of one mode as
+    one mixed batch (one program per mode)."""
+    import jax.numpy as jnp
+
     from dqjax import rollout
 
     dt = _common.DT
     rows = []
-    for ctrl in controllers:
-        for mode in modes:
-            res = rollout(
-                chain,
-                ctrl,
-                _gains(ctrl, k, q0.dtype),
-                q0,
-                goal,
-                steps=steps,
-                record_every=1,
-                plant="panda",
-                plant_options={"mode": mode},
-            )
-            q = np.asarray(res.q)
+    C = len(controllers)
+    for mode in modes:
+        res = rollout(
+            chain,
+            tuple(controllers),
+            _gains(controllers, k, q0.dtype),
+            jnp.broadcast_to(q0, (C, *q0.shape)),
+            jnp.broadcast_to(goal, (C, *goal.shape)),
+            steps=steps,
+            record_every=1,
+            plant="panda",
+            plant_options={"mode": mode},
+            controller_index=np.arange(C)[:, None],
+        )
+        for i, ctrl in enumerate(controllers):
+            q = np.asarray(res.q[i])
             v = np.diff(q, axis=1) / dt
             a = np.diff(v, axis=1) / dt
             j = np.diff(a, axis=1) / dt
-            stopped = np.asarray(res.metrics["joint_limit_hits"]) > 0
+            stopped = np.asarray(res.metrics["joint_limit_hits"][i]) > 0
             free = ~stopped
             over = _over
 
@@ -212,13 +244,15 @@ def check_table(chain, q0, goal, steps, k, controllers, modes) -> pd.DataFrame:
                         np.max(np.abs(j[free]) / chain.jerk_limit) if free.any() else 0
                     ),
                     "median_rms_dev_free_mm": float(
-                        np.median(np.asarray(res.metrics[REFERENCE[ctrl]])[free]) * 1e3
+                        np.median(np.asarray(res.metrics[REFERENCE[ctrl]][i])[free]) * 1e3
                         if free.any()
                         else np.nan
                     ),
                 }
             )
-    return pd.DataFrame(rows)
+    order = {c: i for i, c in enumerate(controllers)}  # rows by law, then mode, as before
+    rows = pd.DataFrame(rows).sort_values("controller", key=lambda c: c.map(order), kind="stable")
+    return rows.reset_index(drop=True)
 
 
 def _figure(limits: pd.DataFrame, path: Path) -> None:
@@ -269,9 +303,11 @@ def main(argv=None) -> dict:
     tr = trials.screw_goals(chain, jax.random.PRNGKey(0), n, dtype="float32")
     valid = np.asarray(tr.valid)
     q0, goal = jnp.asarray(tr.q0)[valid], jnp.asarray(tr.goal)[valid]
-    solve = solve_table(chain, q0, goal, steps, quick)
-    controllers = ("proportional",) if quick else tuple(REFERENCE)
-    limits = limits_table(chain, q0, goal, steps, ks, controllers)
+    # quick: the two laws of the solve table (their default-solve rows come from this run)
+    controllers = SOLVE_LAWS if quick else tuple(REFERENCE)
+    runs = limits_runs(chain, q0, goal, steps, ks, controllers)
+    solve = solve_table(chain, q0, goal, steps, runs["ideal"], ks, quick)
+    limits = limits_table(runs, steps, ks, controllers)
     tr64 = trials.screw_goals(chain, jax.random.PRNGKey(1), n_check, dtype="float64")
     v64 = np.asarray(tr64.valid)
     if not quick:

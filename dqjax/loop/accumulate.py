@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from dqjax import dq, metrics
-from dqjax._numerics import dot_c, safe_sqrt
+from dqjax._numerics import dot_c, materialize, safe_sqrt
 from dqjax.errors import InputError
 from dqjax.loop.objective import TERMS, Objective
 
@@ -192,9 +192,12 @@ def sample(
     Returns the new accumulators, the pose errors and a per-trial flag: all sampled values finite.
     """
     err = metrics.pose_errors_c(pose, goal_final)
-    p = dq.translation_c(pose)
-    dev_s = metrics.screw_deviation_c(refs.screw, p, err)
-    dev_l = metrics.line_deviation_c(refs.line, p)
+    p = materialize(dq.translation_c(pose))
+    # computed once: each has several consumers below (sums, maxima, the finiteness flag), into
+    # each of which XLA:CPU would otherwise fuse its whole expression again
+    dev_s, dev_l = materialize(
+        (metrics.screw_deviation_c(refs.screw, p, err), metrics.line_deviation_c(refs.line, p))
+    )
     within = (err.pos <= tol[0]) & (err.rot <= tol[1])
     first = within & ~acc.reached
     moving = ~acc.reached  # this sample is part of the motion (the entering one included)

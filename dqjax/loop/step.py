@@ -154,12 +154,18 @@ class StepOutput(NamedTuple):
     err_norm: Array  # (B,)
 
 
-def kinematics(chain, q: tuple, cfg: StepConfig) -> tuple[tuple, list]:
-    """Flange pose (8-tuple) and the columns of ``J_s`` (n 6-tuples) of joint rows ``q``."""
+def kinematics(chain, q: tuple, cfg: StepConfig, want_jac: bool = True) -> tuple[tuple, list]:
+    """Flange pose (8-tuple) and the columns of ``J_s`` (n 6-tuples, ``None`` without
+    ``want_jac``) of joint rows ``q``."""
     if cfg.backend == "dq":
-        return kinematics_components(chain.screws, chain.home, q, unroll=not cfg.differentiable)
+        return kinematics_components(
+            chain.screws, chain.home, q, want_jac=want_jac, unroll=not cfg.differentiable
+        )
+    from dqjax.kinematics import forward_kinematics  # noqa: PLC0415
     from dqjax.kinematics import kinematics as kinematics_arrays  # noqa: PLC0415
 
+    if not want_jac:
+        return unstack(forward_kinematics(chain, jnp.stack(q, axis=-1), backend=cfg.backend)), None
     pose, J_s = kinematics_arrays(chain, jnp.stack(q, axis=-1), backend=cfg.backend)
     cols = [tuple(J_s[..., j, i] for j in range(6)) for i in range(J_s.shape[-1])]
     return unstack(pose), cols
@@ -361,7 +367,7 @@ def init_carry(
     horizon = jnp.asarray(steps, dtype) * params.dt
     acc = A.init(q0_t, ~finite, horizon, cfg.objective)
     like = q0_t[0]
-    pose0, _ = kinematics(chain, tuple(q0_t), cfg)
+    pose0, _ = kinematics(chain, tuple(q0_t), cfg, want_jac=False)  # the start pose only
     refs = A.references(tuple(sarray(x, like) for x in pose0), goal_final)
     segment = None
     if needs_start(cfg):  # set from the first sample (step, k = 0)
