@@ -154,7 +154,9 @@ class StepOutput(NamedTuple):
     err_norm: Array  # (B,)
 
 
-def kinematics(chain, q: tuple, cfg: StepConfig, want_jac: bool = True) -> tuple[tuple, list]:
+def kinematics(
+    chain, q: tuple, cfg: StepConfig, want_jac: bool = True
+) -> tuple[tuple, list | None]:
     """Flange pose (8-tuple) and the columns of ``J_s`` (n 6-tuples, ``None`` without
     ``want_jac``) of joint rows ``q``."""
     if cfg.backend == "dq":
