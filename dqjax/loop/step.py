@@ -154,11 +154,19 @@ class StepOutput(NamedTuple):
     err_norm: Array  # (B,)
 
 
-def kinematics(
-    chain, q: tuple, cfg: StepConfig, want_jac: bool = True
-) -> tuple[tuple, list | None]:
-    """Flange pose (8-tuple) and the columns of ``J_s`` (n 6-tuples, ``None`` without
-    ``want_jac``) of joint rows ``q``."""
+def kinematics(chain, q: tuple, cfg: StepConfig) -> tuple[tuple, list]:
+    """Flange pose (8-tuple) and the columns of ``J_s`` (n 6-tuples) of joint rows ``q``."""
+    pose, cols = _kinematics(chain, q, cfg, want_jac=True)
+    assert cols is not None
+    return pose, cols
+
+
+def start_pose(chain, q: tuple, cfg: StepConfig) -> tuple:
+    """The flange pose (8-tuple) of joint rows ``q``, without the Jacobian."""
+    return _kinematics(chain, q, cfg, want_jac=False)[0]
+
+
+def _kinematics(chain, q: tuple, cfg: StepConfig, want_jac: bool) -> tuple[tuple, list | None]:
     if cfg.backend == "dq":
         return kinematics_components(
             chain.screws, chain.home, q, want_jac=want_jac, unroll=not cfg.differentiable
@@ -369,7 +377,7 @@ def init_carry(
     horizon = jnp.asarray(steps, dtype) * params.dt
     acc = A.init(q0_t, ~finite, horizon, cfg.objective)
     like = q0_t[0]
-    pose0, _ = kinematics(chain, tuple(q0_t), cfg, want_jac=False)  # the start pose only
+    pose0 = start_pose(chain, tuple(q0_t), cfg)
     refs = A.references(tuple(sarray(x, like) for x in pose0), goal_final)
     segment = None
     if needs_start(cfg):  # set from the first sample (step, k = 0)
