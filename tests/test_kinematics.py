@@ -6,6 +6,7 @@ and numpy.linalg. The "mjx" backend is tested in tests/test_kinematics_mjx.py.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -590,12 +591,19 @@ def _jacobians_at(q):
     return J_s, spatial_to_geometric(J_s, dq_mod.translation(pose))
 
 
-def _well_conditioned(n=64, seed=0):
-    q = np.asarray(sample_configurations(panda(), jax.random.PRNGKey(seed), (n,), 0.2, "float64"))
-    J_s, J_g = _jacobians_at(q)
-    sig = np.linalg.svd(np.asarray(J_g), compute_uv=False)[:, -1]
+@functools.lru_cache(maxsize=1)
+def _sampled():
+    """2,000 random configurations over the whole joint range (seed 3) with ``J_s``, ``J_g`` and
+    the exact ``σ_min(J_g)``: one draw and one kinematics program for the solve's tests."""
+    q = np.asarray(sample_configurations(panda(), jax.random.PRNGKey(3), (2000,), 0.0, "float64"))
+    J_s, J_g = (np.asarray(x) for x in _jacobians_at(q))
+    return J_s, J_g, np.linalg.svd(J_g, compute_uv=False)[:, -1]
+
+
+def _well_conditioned(n=64):
+    J_s, J_g, sig = (x[:n] for x in _sampled())
     keep = sig > 0.05  # well above ε = 0.02: no damping
-    return np.asarray(J_s)[keep], np.asarray(J_g)[keep]
+    return J_s[keep], J_g[keep]
 
 
 def test_robust_solve_is_the_exact_pseudo_inverse_away_from_singularities():
@@ -617,10 +625,8 @@ def test_robust_solve_is_the_exact_pseudo_inverse_away_from_singularities():
 def test_sigma_min_estimate_is_accurate_near_singularities():
     from dqjax.kinematics.solve import sigma_min_estimate
 
-    q = np.asarray(sample_configurations(panda(), jax.random.PRNGKey(1), (400,), 0.0, "float64"))
-    _, J_g = _jacobians_at(q)
-    true = np.linalg.svd(np.asarray(J_g), compute_uv=False)[:, -1]
-    est = np.asarray(sigma_min_estimate(J_g))
+    _, J_g, true = (x[:400] for x in _sampled())
+    est = np.asarray(sigma_min_estimate(jnp.asarray(J_g)))
     assert np.all(est >= true * (1 - 1e-9))  # an upper bound
     near = true < 0.05
     assert near.sum() >= 10
@@ -673,10 +679,8 @@ def test_robust_solve_derivative_matches_finite_differences_where_damped():
     from dqjax.defaults import EPSILON
     from dqjax.kinematics.solve import robust_solve, sigma_min_estimate
 
-    q = np.asarray(sample_configurations(panda(), jax.random.PRNGKey(3), (1500,), 0.0, "float64"))
-    _, J_g = _jacobians_at(q)
-    sig = np.linalg.svd(np.asarray(J_g), compute_uv=False)[:, -1]
-    J = jnp.asarray(np.asarray(J_g)[sig < EPSILON])
+    _, J_g, sig = _sampled()
+    J = jnp.asarray(J_g[sig < EPSILON])
     assert len(J) >= 40
     rng = np.random.default_rng(0)
     xi, c = jnp.asarray(rng.normal(size=(len(J), 6))), jnp.asarray(rng.normal(size=(len(J), 7)))
