@@ -1,0 +1,147 @@
+"""The damped solve's schemes side by side, and a proposal: variable damping from one factor.
+
+The rollout's default solve (``Solve()``: variable damping, ``dqjax.kinematics.solve``) factors
+``A₀ = J Jᵀ`` twice per step: once (with the floor shift ``z₀``) to estimate ``σ²_min`` by inverse
+iteration, once with ``z₀ + λ²(σ²_min)`` for the solve. The paper's constant damping factors once.
+The proposal timed here (**not** the library's solve) factors once per step with the damping of
+the *previous* step, ``A = A₀ + (z₀ + λ²_prev) I``, solves with that factor, and estimates this
+step's ``σ²_min = est(A) − z₀ − λ²_prev`` from it for the next step: one factor, the damping one
+control period late (away from singularities ``λ² = 0`` and it is the same exact pseudo-inverse).
+
+Per arm (batch ``--batch`` of Panda geometric Jacobians at random configurations over the whole
+joint range, ``--dtype``): the time of ``constant``, ``variable`` (two factors, the default) and
+``one-factor``; and how well the one-factor ``σ²_min`` matches numpy's SVD where the damping acts
+(``σ_min < ε``), with ``λ²_prev`` the damping of the configuration itself (the steady state of a
+slow motion) and 0 (a step into a singular region from a regular one). Usage::
+
+    python benchmarks/bench_solve_schemes.py                   # CPU: batch 16384, float32
+
+Writes ``benchmarks/results/solve_schemes_<platform>.json`` (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import print_table, time_fn, write_result  # noqa: E402
+
+from dqjax import dq  # noqa: E402
+from dqjax._numerics import materialize, sarray  # noqa: E402
+from dqjax.defaults import EPSILON, LAMBDA2_MAX  # noqa: E402
+from dqjax.kinematics import kinematics, panda, sample_configurations  # noqa: E402
+from dqjax.kinematics import solve as S  # noqa: E402
+from dqjax.kinematics.api import spatial_to_geometric  # noqa: E402
+
+
+def _rows(xi):
+    return [xi[..., j] for j in range(6)]
+
+
+def scheme(name: str):
+    """``f(J, xi, lambda2_prev) -> (q_dot, lambda2_next)`` of a scheme (component kernels)."""
+
+    def library(J, xi, lam_prev):
+        q, (_, lam) = S.robust_solve_components(
+            S._cols(J), _rows(xi), name, S.DEFAULT_DAMPING, EPSILON, LAMBDA2_MAX
+        )
+        return jnp.stack(q, -1), jnp.broadcast_to(lam, xi.shape[:-1])
+
+    def one_factor(J, xi, lam_prev):
+        cols, like = S._cols(J), xi[..., 0]
+        A0 = materialize({k: sarray(v, like) for k, v in S._gram(cols).items()})
+        shift = materialize(S._floor(A0, like.dtype) + lam_prev)
+        L, inv_d = S._cholesky(S._shift(A0, shift))
+        sigma2 = jnp.maximum(S._sigma2_estimate(L, inv_d, S.ITERATIONS) - shift, 0.0)
+        w = S._cho_solve(L, inv_d, _rows(xi))
+        q = S._apply_transpose(cols, w, like)
+        return jnp.stack(q, -1), S.variable_damping(sigma2, EPSILON, LAMBDA2_MAX)
+
+    return one_factor if name == "one-factor" else library
+
+
+def warm_one_factor(J, xi, lam_prev, x_prev):
+    """The one-factor step with the inverse iteration started from the previous step's vector
+    (``x_prev``, 6 arrays; a loop would carry it): ``(lambda2_next, x_next)``."""
+    cols, like = S._cols(J), xi[..., 0]
+    A0 = materialize({k: sarray(v, like) for k, v in S._gram(cols).items()})
+    shift = materialize(S._floor(A0, like.dtype) + lam_prev)
+    L, inv_d = S._cholesky(S._shift(A0, shift))
+    x = list(x_prev)
+    for _ in range(S.ITERATIONS):
+        x, _ = S._iterate(L, inv_d, x)
+    rayleigh, _, pivot = S._bounds_at(L, inv_d, x)
+    sigma2 = jnp.maximum(jnp.minimum(rayleigh, pivot) - shift, 0.0)
+    return S.variable_damping(sigma2, EPSILON, LAMBDA2_MAX), jnp.stack(x)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=16384)
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--repeats", type=int, default=21)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    dtype = jnp.dtype(args.dtype)
+    chain = panda()
+    q = sample_configurations(chain, jax.random.PRNGKey(0), (args.batch,), 0.0, "float64")
+    pose, J_s = kinematics(chain, q)
+    J64 = np.asarray(spatial_to_geometric(J_s, dq.translation(pose)))
+    J = jnp.asarray(J64, dtype)
+    xi = jnp.asarray(np.random.default_rng(0).normal(size=(args.batch, 6)), dtype)
+    sigma = np.linalg.svd(J64, compute_uv=False)[:, -1]
+    lam_true = np.where(sigma < EPSILON, LAMBDA2_MAX * (1 - (sigma / EPSILON) ** 2), 0.0)
+    rows = []
+    for name in ("constant", "variable", "one-factor") * 2:  # two rounds, interleaved
+        f = jax.jit(scheme(name))
+        t = time_fn(f, J, xi, jnp.asarray(lam_true, dtype), repeats=args.repeats)
+        rows.append({"scheme": name, "ns_per_arm": 1e9 * t["min_s"] / args.batch, **t})
+    print_table(rows, [("scheme", "scheme", ""), ("ns_per_arm", "ns/arm (min)", ".1f")])
+    # the one-factor estimate of σ²_min where the damping acts, against numpy's SVD
+    near = sigma < EPSILON
+    accuracy = {}
+    f1 = jax.jit(scheme("one-factor"))
+    for label, lam_prev in (("lambda2_prev = own", lam_true), ("lambda2_prev = 0", 0 * lam_true)):
+        _, lam_next = f1(J, xi, jnp.asarray(lam_prev, dtype))
+        accuracy[label] = lam_next
+    _, lam_var = jax.jit(scheme("variable"))(J, xi, jnp.asarray(lam_true, dtype))
+    accuracy["variable (two factors)"] = lam_var
+    # warm start: the iteration vector carried over steps at the same J (a slow motion)
+    warm = jax.jit(warm_one_factor)
+    x = jnp.full((6, args.batch), 6**-0.5, dtype)
+    for k in range(1, 6):
+        lam_k, x = warm(J, xi, jnp.asarray(lam_true, dtype), tuple(x))
+        if k in (1, 2, 5):
+            accuracy[f"lambda2_prev = own, warm start, step {k}"] = lam_k
+    for label, lam_next in list(accuracy.items()):
+        if isinstance(lam_next, dict):
+            continue
+        err = np.abs(np.asarray(lam_next, np.float64) - lam_true)[near]
+        accuracy[label] = {
+            "trials_damped": int(near.sum()),
+            "median_abs_lambda2_error": float(np.median(err)) if err.size else None,
+            "max_abs_lambda2_error": float(err.max()) if err.size else None,
+            "share_off_by_10pct_of_lambda2_max": float(np.mean(err > 0.1 * LAMBDA2_MAX)),
+        }
+    for label, a in accuracy.items():
+        print(f"λ² against the SVD's, damped trials, {label}: {a}")
+    path = write_result(
+        f"solve_schemes_{jax.default_backend()}",
+        {"batch": args.batch, "dtype": args.dtype, "rows": rows, "lambda2_accuracy": accuracy},
+        args.out,
+    )
+    print(f"wrote {path}")
+    return {"rows": rows, "accuracy": accuracy}
+
+
+if __name__ == "__main__":
+    main()
