@@ -277,7 +277,13 @@ def jax_context(device: str, dtype: str = "float32") -> contextlib.ExitStack:
             devices = []
         if not devices:
             raise ConfigError(f"device {device!r}: JAX finds no {device.upper()} on this machine")
-        stack.enter_context(jax.default_device(devices[0]))
+        # Already JAX's default: left alone, since a default device is part of every jit cache
+        # key (programs of the process traced outside this context would be traced again).
+        unchanged = getattr(jax.config, "jax_default_device", None) is None and (
+            devices[0] == jax.devices()[0]
+        )
+        if not unchanged:
+            stack.enter_context(jax.default_device(devices[0]))
     if dtype == "float64":
         stack.enter_context(jax.enable_x64(True))
     return stack

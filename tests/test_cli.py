@@ -410,3 +410,23 @@ def test_render_reruns_the_worst_trial_and_writes_a_gif(full_run, capsys):
                        (["--size", "big"], "WIDTHxHEIGHT")):  # fmt: skip
         code, _, err = run_cli(["render", "--sweep", str(full_run), *bad], capsys)
         assert code == 2 and match in err
+
+
+@pytest.mark.skipif(
+    __import__("jax").default_backend() != "cpu", reason="the default device is a CPU here"
+)
+def test_device_context_leaves_the_default_device_alone_when_it_is_the_default():
+    """``--device cpu`` on a CPU machine changes no JAX setting: a default device is part of
+    every jit cache key, and a function traced before would be traced again inside."""
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda x: 2.0 * x)
+    f(jnp.ones(3, jnp.float32))
+    size = f._cache_size()
+    with cli.jax_context("cpu"):
+        assert getattr(jax.config, "jax_default_device", None) is None
+        f(jnp.ones(3, jnp.float32))
+        assert f._cache_size() == size
+    with pytest.raises(config.ConfigError, match="no GPU"):
+        cli.jax_context("gpu")
