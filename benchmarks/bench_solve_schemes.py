@@ -47,31 +47,10 @@ def _rows(xi):
     return [xi[..., j] for j in range(6)]
 
 
-def scheme(name: str):
-    """``f(J, xi, lambda2_prev) -> (q_dot, lambda2_next)`` of a scheme (component kernels)."""
-
-    def library(J, xi, lam_prev):
-        q, (_, lam) = S.robust_solve_components(
-            S._cols(J), _rows(xi), name, S.DEFAULT_DAMPING, EPSILON, LAMBDA2_MAX
-        )
-        return jnp.stack(q, -1), jnp.broadcast_to(lam, xi.shape[:-1])
-
-    def one_factor(J, xi, lam_prev):
-        cols, like = S._cols(J), xi[..., 0]
-        A0 = materialize({k: sarray(v, like) for k, v in S._gram(cols).items()})
-        shift = materialize(S._floor(A0, like.dtype) + lam_prev)
-        L, inv_d = S._cholesky(S._shift(A0, shift))
-        sigma2 = jnp.maximum(S._sigma2_estimate(L, inv_d, S.ITERATIONS) - shift, 0.0)
-        w = S._cho_solve(L, inv_d, _rows(xi))
-        q = S._apply_transpose(cols, w, like)
-        return jnp.stack(q, -1), S.variable_damping(sigma2, EPSILON, LAMBDA2_MAX)
-
-    return one_factor if name == "one-factor" else library
-
-
-def warm_one_factor(J, xi, lam_prev, x_prev):
-    """The one-factor step with the inverse iteration started from the previous step's vector
-    (``x_prev``, 6 arrays; a loop would carry it): ``(lambda2_next, x_next)``."""
+def one_factor(J, xi, lam_prev, x_prev):
+    """The proposal's step: ``A = J Jᵀ + (z₀ + λ²_prev) I`` factored once, the solve with it, and
+    this step's ``λ²`` from inverse iteration on it started at ``x_prev`` (6 arrays: the start
+    vector, or the previous step's, which a loop would carry); ``(q_dot, λ²_next, x_next)``."""
     cols, like = S._cols(J), xi[..., 0]
     A0 = materialize({k: sarray(v, like) for k, v in S._gram(cols).items()})
     shift = materialize(S._floor(A0, like.dtype) + lam_prev)
@@ -81,7 +60,24 @@ def warm_one_factor(J, xi, lam_prev, x_prev):
         x, _ = S._iterate(L, inv_d, x)
     rayleigh, _, pivot = S._bounds_at(L, inv_d, x)
     sigma2 = jnp.maximum(jnp.minimum(rayleigh, pivot) - shift, 0.0)
-    return S.variable_damping(sigma2, EPSILON, LAMBDA2_MAX), jnp.stack(x)
+    q = S._apply_transpose(cols, S._cho_solve(L, inv_d, _rows(xi)), like)
+    return jnp.stack(q, -1), S.variable_damping(sigma2, EPSILON, LAMBDA2_MAX), jnp.stack(x)
+
+
+def scheme(name: str):
+    """``f(J, xi, lambda2_prev) -> (q_dot, lambda2_next)`` of a scheme (component kernels)."""
+
+    def library(J, xi, lam_prev):
+        q, (_, lam) = S.robust_solve_components(
+            S._cols(J), _rows(xi), name, S.DEFAULT_DAMPING, EPSILON, LAMBDA2_MAX
+        )
+        return jnp.stack(q, -1), jnp.broadcast_to(lam, xi.shape[:-1])
+
+    def cold_one_factor(J, xi, lam_prev):  # from the all-ones start vector
+        q, lam, _ = one_factor(J, xi, lam_prev, S._start_vector())
+        return q, lam
+
+    return cold_one_factor if name == "one-factor" else library
 
 
 def main(argv=None) -> dict:
@@ -106,25 +102,25 @@ def main(argv=None) -> dict:
         t = time_fn(f, J, xi, jnp.asarray(lam_true, dtype), repeats=args.repeats)
         rows.append({"scheme": name, "ns_per_arm": 1e9 * t["min_s"] / args.batch, **t})
     print_table(rows, [("scheme", "scheme", ""), ("ns_per_arm", "ns/arm (min)", ".1f")])
-    # the one-factor estimate of σ²_min where the damping acts, against numpy's SVD
+
+    # the one-factor estimate of λ² where the damping acts, against the SVD's
+    cold, two = jax.jit(scheme("one-factor")), jax.jit(scheme("variable"))
+    own, zero = jnp.asarray(lam_true, dtype), jnp.zeros(args.batch, dtype)
+    estimates = {
+        "lambda2_prev = own": cold(J, xi, own)[1],
+        "lambda2_prev = 0": cold(J, xi, zero)[1],
+        "variable (two factors)": two(J, xi, own)[1],
+    }
+    # warm start: the iteration vector carried over steps at the same J (a slow motion)
+    warm = jax.jit(one_factor)
+    x = jnp.full((6, args.batch), 6**-0.5, dtype)
+    for step in range(1, 6):
+        _, lam_k, x = warm(J, xi, own, tuple(x))
+        if step in (1, 2, 5):
+            estimates[f"lambda2_prev = own, warm start, step {step}"] = lam_k
     near = sigma < EPSILON
     accuracy = {}
-    f1 = jax.jit(scheme("one-factor"))
-    for label, lam_prev in (("lambda2_prev = own", lam_true), ("lambda2_prev = 0", 0 * lam_true)):
-        _, lam_next = f1(J, xi, jnp.asarray(lam_prev, dtype))
-        accuracy[label] = lam_next
-    _, lam_var = jax.jit(scheme("variable"))(J, xi, jnp.asarray(lam_true, dtype))
-    accuracy["variable (two factors)"] = lam_var
-    # warm start: the iteration vector carried over steps at the same J (a slow motion)
-    warm = jax.jit(warm_one_factor)
-    x = jnp.full((6, args.batch), 6**-0.5, dtype)
-    for k in range(1, 6):
-        lam_k, x = warm(J, xi, jnp.asarray(lam_true, dtype), tuple(x))
-        if k in (1, 2, 5):
-            accuracy[f"lambda2_prev = own, warm start, step {k}"] = lam_k
-    for label, lam_next in list(accuracy.items()):
-        if isinstance(lam_next, dict):
-            continue
+    for label, lam_next in estimates.items():
         err = np.abs(np.asarray(lam_next, np.float64) - lam_true)[near]
         accuracy[label] = {
             "trials_damped": int(near.sum()),

@@ -29,6 +29,7 @@ __all__ = [
     "Recorded",
     "record",
     "record_runs",
+    "rollout_laws",
     "screw_path",
     "line_path",
     "write_json",
@@ -186,6 +187,24 @@ def record_runs(
         **kwargs,
     )
     return {lb: rec.rows(i) for i, lb in enumerate(labels)}
+
+
+def rollout_laws(chain, laws: Sequence, gains: Mapping[str, Any], q0, goal, **kwargs):
+    """:func:`dqjax.rollout` of every law in ``laws`` on every trial of ``q0 (..., n)``,
+    ``goal (..., 8)``, as one mixed batch (``controller_index``: one compiled program for all
+    the laws; a row's numbers are those of its law run alone, to float rounding). The result's
+    batch axes are ``(len(laws), ...)``; ``gains`` broadcast against them."""
+    q0, goal = jnp.asarray(q0), jnp.asarray(goal)
+    C = len(laws)
+    return rollout(
+        chain,
+        tuple(laws),
+        gains,
+        jnp.broadcast_to(q0, (C, *q0.shape)),
+        jnp.broadcast_to(goal, (C, *goal.shape)),
+        controller_index=np.arange(C).reshape(C, *[1] * (q0.ndim - 1)),
+        **kwargs,
+    )
 
 
 def screw_path(pose0, goal, n: int = 200) -> np.ndarray:

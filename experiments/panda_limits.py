@@ -74,23 +74,18 @@ def _gains(ctrls, k, dtype):
 
 def _run(chain, ctrls, ks, q0, goal, steps, **kwargs) -> dict[str, dict[str, np.ndarray]]:
     """One rollout of every law in ``ctrls`` × every gain in ``ks`` × every trial, as one mixed
-    batch ``(C, G, trials)`` (``controller_index``: one compiled program for all the laws; a row's
-    numbers are those of its law run alone, to float rounding); ``{ctrl: {metric: (G, trials)}}``.
+    batch ``(C, G, trials)`` (:func:`_common.rollout_laws`); ``{ctrl: {metric: (G, trials)}}``.
     """
     import jax.numpy as jnp
 
-    from dqjax import rollout
-
-    C, G = len(ctrls), len(ks)
-    dtype = q0.dtype
-    res = rollout(
+    G = len(ks)
+    res = _common.rollout_laws(
         chain,
-        tuple(ctrls),
-        _gains(ctrls, np.asarray(ks)[None, :, None], dtype),
-        jnp.broadcast_to(q0, (C, G, *q0.shape)),
-        jnp.broadcast_to(goal, (C, G, *goal.shape)),
+        ctrls,
+        _gains(ctrls, np.asarray(ks)[:, None], q0.dtype),
+        jnp.broadcast_to(q0, (G, *q0.shape)),
+        jnp.broadcast_to(goal, (G, *goal.shape)),
         steps=steps,
-        controller_index=np.arange(C)[:, None, None],
         **kwargs,
     )
     metrics = {k: np.asarray(v) for k, v in res.metrics.items()}
@@ -185,27 +180,25 @@ def _over(x, limit, rows) -> int:
 def check_table(chain, q0, goal, steps, k, controllers, modes) -> pd.DataFrame:
     """Limits checked on trajectories recorded at every step (float64); the laws of one mode as
     one mixed batch (one program per mode)."""
-    import jax.numpy as jnp
-
-    from dqjax import rollout
-
     dt = _common.DT
     rows = []
-    C = len(controllers)
-    for mode in modes:
-        res = rollout(
+    runs = {
+        mode: _common.rollout_laws(
             chain,
-            tuple(controllers),
+            controllers,
             _gains(controllers, k, q0.dtype),
-            jnp.broadcast_to(q0, (C, *q0.shape)),
-            jnp.broadcast_to(goal, (C, *goal.shape)),
+            q0,
+            goal,
             steps=steps,
             record_every=1,
             plant="panda",
             plant_options={"mode": mode},
-            controller_index=np.arange(C)[:, None],
         )
-        for i, ctrl in enumerate(controllers):
+        for mode in modes
+    }
+    for i, ctrl in enumerate(controllers):
+        for mode in modes:
+            res = runs[mode]
             q = np.asarray(res.q[i])
             v = np.diff(q, axis=1) / dt
             a = np.diff(v, axis=1) / dt
@@ -250,9 +243,7 @@ def check_table(chain, q0, goal, steps, k, controllers, modes) -> pd.DataFrame:
                     ),
                 }
             )
-    order = {c: i for i, c in enumerate(controllers)}  # rows by law, then mode, as before
-    rows = pd.DataFrame(rows).sort_values("controller", key=lambda c: c.map(order), kind="stable")
-    return rows.reset_index(drop=True)
+    return pd.DataFrame(rows)
 
 
 def _figure(limits: pd.DataFrame, path: Path) -> None:
