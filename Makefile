@@ -48,7 +48,7 @@ lint: $(STAMP)
 	$(PY) -m mypy
 
 test: lint
-	$(GPU_ENV) $(PY) -m pytest -q -n 2 --dist loadfile
+	$(GPU_ENV) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 format: $(STAMP)
 	$(PY) -m ruff format dqjax tests benchmarks experiments

@@ -79,3 +79,27 @@ def _free_compiled_programs():
 def pytest_unconfigure(config):
     if _OWNS_CACHE and not hasattr(config, "workerinput"):  # the controller, not an xdist worker
         shutil.rmtree(os.environ["DQJAX_TEST_XLA_CACHE"], ignore_errors=True)
+
+
+# Seconds per test file on the 2-core CI machine (sum of its tests' durations, `--durations=0`,
+# 2026-12-24). `make test` runs whole files on two xdist workers (`--dist loadfile`); xdist would
+# hand them out by decreasing number of tests, which leaves the few long files (experiments,
+# notebooks, distributed) to the end and one worker idle for ~100 s while the other finishes them.
+# Handing out the longest files first (`--no-loadscope-reorder` keeps this order) fills that tail
+# with short ones. Files not listed count as the shortest; only the order depends on these numbers.
+FILE_SECONDS = {
+    "test_loop.py": 154, "test_kinematics.py": 144, "test_experiments.py": 142,
+    "test_distributed.py": 113, "test_tuning.py": 112, "test_notebooks.py": 104, "test_dq.py": 88,
+    "test_results.py": 83, "test_experiments_long.py": 79, "test_rollout.py": 54,
+    "test_parallel.py": 52, "test_trials.py": 52, "test_kernel.py": 48, "test_baselines.py": 47,
+    "test_cli.py": 46, "test_plants.py": 41, "test_controllers_as_data.py": 35,
+    "test_robots.py": 33, "test_controllers.py": 31, "test_compilations.py": 23,
+    "test_kinematics_mjx.py": 22, "test_goals.py": 20, "test_mjx_plant.py": 19,
+    "test_components.py": 17, "test_demo.py": 15, "test_sweep_lock.py": 13, "test_metrics.py": 13,
+    "test_quat.py": 13, "test_sweep.py": 7, "test_dual.py": 6, "test_rendering.py": 4,
+}  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest files first, each file's tests in their own order (a stable sort)."""
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))
