@@ -366,12 +366,21 @@ IK_BLOCK = 1 << 16
 """Rows of the largest IK block of :func:`check_reachability` (memory, not speed)."""
 
 
+IK_MIN_BLOCK = 64
+"""Rows of the smallest IK block: checks of up to this many goals share one compiled IK."""
+
+
 def ik_block(m: int) -> int:
-    """Rows per IK call of a check of ``m`` goals: ``m`` rounded up to a multiple of 8, at most
+    """Rows per IK call of a check of ``m`` goals: ``m`` rounded up to the next of 64, 96, 128,
+    192, 256, 384, … (``2ᵏ`` and ``1.5·2ᵏ``: at most half again as many rows as asked), at most
     :data:`IK_BLOCK`. Both passes (the start, then the restarts of the goals it missed) run in
     blocks of this one shape, so a sampler compiles its IK once (a sampler's rounds all check
-    the same number of candidates)."""
-    return min(-(-int(m) // 8) * 8, IK_BLOCK)
+    the same number of candidates), and checks of nearby sizes share it (one IK compile of
+    5-9 s on a 2-core CPU for 10, 20 or 50 goals, not three); a row's result does not depend on
+    the block (:func:`_ik_blocks`)."""
+    m = max(int(m), IK_MIN_BLOCK)
+    up = 1 << (m - 1).bit_length()  # the power of two >= m
+    return min(up * 3 // 4 if up * 3 // 4 >= m else up, IK_BLOCK)
 
 
 def _ik_blocks(chain, seeds, goal, iterations, tol, sphere, block):

@@ -277,3 +277,33 @@ def test_restarts_only_where_the_start_fails_match_one_pass_over_every_seed(chai
     for i in np.flatnonzero(valid):
         pos, rot = pose_errors(chain, res.q_goal[i], goal[i])
         assert pos <= 1e-3 and rot <= 1e-3
+
+
+def test_ik_blocks_are_few_shapes_half_again_as_large_at_most():
+    """Checks of nearby sizes share one IK shape: every size up to 64 one block, then ``2ᵏ`` and
+    ``1.5·2ᵏ`` (each block holds its rows, with at most half as many again), capped at IK_BLOCK."""
+    sizes = np.arange(1, 3 * T.IK_BLOCK)
+    blocks = np.asarray([T.ik_block(int(m)) for m in sizes])
+    assert np.all(blocks >= np.minimum(sizes, T.IK_BLOCK))
+    assert np.all(blocks <= np.maximum(T.IK_MIN_BLOCK, np.ceil(1.5 * sizes)))
+    assert np.all(np.diff(blocks) >= 0) and blocks.max() == T.IK_BLOCK
+    assert set(blocks[: T.IK_MIN_BLOCK]) == {T.IK_MIN_BLOCK}
+    assert len(set(blocks[sizes <= 1024])) == 9  # 64, 96, 128, ..., 768, 1024
+
+
+def test_checks_of_nearby_sizes_compile_the_ik_once(chain):
+    """10 and 50 goals: one IK program (the first test of this file to draw 64 rows compiles it),
+    and each check's verdicts are its own rows' (the 50 goals' first 10 are the 10 goals)."""
+    from dqjax.kinematics import forward_kinematics, sample_configurations
+
+    k0, k1 = jax.random.split(jax.random.key(11))
+    q0 = sample_configurations(chain, k0, (50,), 0.1, dtype=jnp.float64)
+    goal = forward_kinematics(chain, sample_configurations(chain, k1, (50,), 0.1, jnp.float64))
+    before = T._ik_rows._cache_size()
+    small = T.check_reachability(chain, jax.random.key(1), q0[:10], goal[:10], restarts=0)
+    large = T.check_reachability(chain, jax.random.key(1), q0, goal, restarts=0)
+    assert T._ik_rows._cache_size() - before <= 1
+    for name in ("reason", "q_goal", "pos_err", "rot_err"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(small, name)), np.asarray(getattr(large, name))[:10], err_msg=name
+        )
