@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Why the decoupled law's default-loop rollout takes minutes to compile on the GPU (2026-12-24):
-# its first call at two batches, against the proportional law's, with XLA's autotuner off, and one
-# with the optimised HLO dumped. Run from the repository root on the device, .whl/ carried.
+# Which program of the default loop compiles for minutes on the GPU (2026-12-24): the XLA path of
+# the decoupled law at two batches, with the autotuner off, and one run with the HLO dumped (result:
+# it is not the XLA path, 8.5-10.5 s, but the fused Pallas kernel; benchmarks/results/gpu_h100_2026-12-24c/).
+# Run from the repository root on the device, .whl/ carried.
 set -u
 SITE=$(mktemp -d)
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
