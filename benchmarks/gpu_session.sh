@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Device calls of the GPU sessions: the fused kernel's tests, the before/after of the hot loop, the MJX
-# plant, the fused kernel against the XLA path and the sweeps; PARTS picks (default: one 10-minute call)
+# plant, the fused kernel against the XLA path, the sweeps, the rooflines and the default loop's
+# compile times (compileprobe); PARTS picks (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
 # ROOFLINE_T: the roofline steps' limit in seconds (default 150; the decoupled law's default loop
@@ -35,6 +36,25 @@ has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs c
 has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
   --out "$OUT/sweep_million_gpu.json"
 has roofline && run "${ROOFLINE_T:-150}" benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
+# The default loop's first calls with JAX's compile log (2026-12-24: the XLA path compiles in
+# 8.5-10.5 s at any batch, autotuner on or off, the fused kernel for minutes;
+# results/gpu_h100_2026-12-24c/). first_call limit name law batch kernel [bench_rollout args].
+first_call() {
+  local t=$1 name=$2 c=$3 b=$4 k=$5; shift 5
+  echo "== [$(date -u +%T)] $name: $c, default loop, batch $b, $k, XLA_FLAGS='${XLA_FLAGS:-}'"
+  JAX_LOG_COMPILES=1 timeout "$t" python3 benchmarks/bench_rollout.py --batch "$b" --steps 20 \
+    --backends dq --controllers "$c" --kernels "$k" --processes 0 --repeats 1 --loops default \
+    --no-compile-time --out "$OUT/first_call_$name.json" "$@" > "$OUT/first_call_$name.log" 2>&1
+  echo "   rc=$? $(date -u +%T)"
+  grep -i "compilation of jit(_core_static)\|compilation of jit(_sharded)\|slow compile\|first call" "$OUT/first_call_$name.log"
+}
+has compileprobe && {
+  first_call 100 dec64k decoupled 65536 xla
+  first_call 120 dec1m decoupled 1048576 xla
+  XLA_FLAGS=--xla_gpu_autotune_level=0 first_call 120 dec1m_noautotune decoupled 1048576 xla
+  first_call 90 pallas_prop64k proportional 65536 pallas --steps-per-kernel 10
+  first_call 170 pallas_dec64k decoupled 65536 pallas --steps-per-kernel 10
+}
 has rooflinedec && run "${ROOFLINE_T:-150}" benchmarks/roofline.py --loops paper default --controllers decoupled \
   --out "$OUT/roofline_gpu_decoupled.json"
 date -u

@@ -380,7 +380,8 @@ def ik_block(m: int) -> int:
     the block (:func:`_ik_blocks`)."""
     m = max(int(m), IK_MIN_BLOCK)
     up = 1 << (m - 1).bit_length()  # the power of two >= m
-    return min(up * 3 // 4 if up * 3 // 4 >= m else up, IK_BLOCK)
+    three_quarters = up * 3 // 4  # 1.5 times the power of two below
+    return min(three_quarters if three_quarters >= m else up, IK_BLOCK)
 
 
 def _ik_blocks(chain, seeds, goal, iterations, tol, sphere, block):
