@@ -675,7 +675,8 @@ def rollout(
         kernel: ``"xla"`` (default: the step as a ``lax.scan`` of XLA fusions, the reference) or
             ``"pallas"`` (GPU: the fused multi-step Pallas kernel of :mod:`dqjax.loop.kernel`,
             ``steps_per_kernel`` steps per call with the carry on chip; the same numbers to float
-            rounding; 3.8-4.4x the XLA path's throughput on an H100, but its first call of the
+            rounding; 3.8-4.4x the XLA path's throughput on an H100 for the default loop at batch
+            1,048,576, but its first call of the
             default loop compiles for ~3.5 minutes, against ~10-16 s for the XLA path: for large
             sweeps and benchmarks, not for notebooks; ``docs/performance.md``), or a
             :class:`dqjax.loop.kernel.Pallas` with its options (block size,
