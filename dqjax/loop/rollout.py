@@ -676,9 +676,9 @@ def rollout(
             ``"pallas"`` (GPU: the fused multi-step Pallas kernel of :mod:`dqjax.loop.kernel`,
             ``steps_per_kernel`` steps per call with the carry on chip; the same numbers to float
             rounding; 3.8-4.4x the XLA path's throughput on an H100 for the default loop at batch
-            1,048,576, but its first call of the
-            default loop compiles for ~3.5 minutes, against ~10-16 s for the XLA path: for large
-            sweeps and benchmarks, not for notebooks; ``docs/performance.md``), or a
+            1,048,576, but its first call there compiles for ~3.5 minutes, against ~10-16 s for
+            the XLA path: for large sweeps and benchmarks, not for notebooks;
+            ``docs/performance.md``), or a
             :class:`dqjax.loop.kernel.Pallas` with its options (block size,
             ``num_warps``, ``interpret=True`` to run it on CPU). Not for goal sequences, the
             ``"mjx"`` backend or a traced chain; ``record_every`` must be a multiple of
