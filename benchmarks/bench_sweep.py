@@ -109,10 +109,16 @@ def _child(spec: dict) -> None:
             local.stack = ["other" if main else "thread:other"]
         return local.stack
 
+    # [phase, program, XLA compile (or cache load) s, its end in s since start], above 20 ms
+    programs: list[list] = []
+
     def on_duration(event: str, duration: float, **kwargs) -> None:
         if event.startswith("/jax/core/compile/"):
             top = stack()[-1]
             compiles[top] = compiles.get(top, 0.0) + duration
+            if event.endswith("backend_compile_duration") and duration >= 0.02:
+                name = str(kwargs.get("fun_name", "?"))
+                programs.append([top, name, round(duration, 3), round(time.time() - t_main, 2)])
 
     jax.monitoring.register_event_duration_secs_listener(on_duration)
 
@@ -140,6 +146,17 @@ def _child(spec: dict) -> None:
         chunk_files if Path(path).parent.name == "chunks" else merged_file
     )(table, path)
     sweep.summarize = timed("summary", sweep.summarize)
+    sweep._order = timed("merge", sweep._order)  # the merged table's ordering
+    returned: list[float] = []  # when run_sweep returned (then the CLI prints the summary)
+    run_sweep = sweep.run_sweep
+
+    def run_sweep_timed(*args, **kwargs):
+        try:
+            return run_sweep(*args, **kwargs)
+        finally:
+            returned.append(time.time())
+
+    sweep.run_sweep = run_sweep_timed
     plotting.sweep_figures = timed("figures", plotting.sweep_figures)
     if hasattr(sweep, "_compile_chunk"):  # compiled ahead, in a thread, while sampling
         if spec.get("no_ahead"):  # for an A/B measurement: the thread does nothing
@@ -179,8 +196,10 @@ def _child(spec: dict) -> None:
                 "t_main": t_main,
                 "t_sweep": t_sweep,
                 "t_end": t_end,
+                "t_returned": returned[0] if returned else None,
                 "phases": phases,
                 "compiles": compiles,
+                "programs": programs,
                 "overlap_span": span[1] - span[0] if span else None,
                 "device": device_label(),
                 "devices": [str(d) for d in jax.devices()],
@@ -290,6 +309,12 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, process
         "device": r["device"],
         "devices": r["devices"],
         "jax": r["jax"],
+        # inside "other": ordering the merged table, the CLI after run_sweep returned (summary
+        # print), and the child's exit (freeing the rows) as the parent sees it
+        "merge_order_s": ph.get("merge", 0.0),
+        "after_sweep_s": r["t_end"] - r["t_returned"] if r.get("t_returned") else None,
+        "exit_s": t_exit - r["t_end"],
+        "programs": r.get("programs", []),
     }
     known = sum(
         row[k]

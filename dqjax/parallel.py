@@ -290,7 +290,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> str | Non
 
 
 # --------------------------------------------------------------------------------------------
-# Worker processes pinned to cores
+# Compiling in threads
 
 
 def available_cores() -> list[int]:
@@ -298,6 +298,59 @@ def available_cores() -> list[int]:
     if hasattr(os, "sched_getaffinity"):
         return sorted(os.sched_getaffinity(0))
     return list(range(os.cpu_count() or 1))
+
+
+CONCURRENT_COMPILE_MIN_CORES = 4
+"""Cores from which independent XLA compilations run at once in threads (XLA compiles without
+Python's lock): ``dqjax sweep`` compiles its chunk programs while it draws the trials, and
+``dqjax.evaluate(compile_only=True)`` compiles its programs side by side. Measured on the 2-core
+CPU (the 64-trial sweep of ``benchmarks/bench_sweep.py --job small``, cold): 32.6 s with the
+compile-ahead, 28.2 s without: XLA's CPU compiler already uses both cores, and two compilations
+at once slowed each other by ~2.4×. On GPU hosts (16 cores) the compilations are
+single-threaded passes (``docs/performance.md``, "Compile time on a GPU") and overlap."""
+
+
+def compiles_concurrently() -> bool:
+    """Whether this machine has the cores to run XLA compilations side by side
+    (:data:`CONCURRENT_COMPILE_MIN_CORES`)."""
+    return len(available_cores()) >= CONCURRENT_COMPILE_MIN_CORES
+
+
+def in_callers_context(fn: Callable) -> Callable:
+    """``fn`` wrapped to run in another thread with this thread's JAX settings (``x64`` and the
+    default device are per-thread context settings in JAX)."""
+    import contextlib  # noqa: PLC0415
+
+    x64 = bool(getattr(jax.config, "jax_enable_x64", False))
+    device = getattr(jax.config, "jax_default_device", None)
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with contextlib.ExitStack() as stack:
+            if device is not None:
+                stack.enter_context(jax.default_device(device))
+            stack.enter_context(jax.enable_x64(x64))
+            return fn(*args, **kwargs)
+
+    return run
+
+
+def run_concurrently(jobs: Sequence[Callable[[], Any]]) -> list:
+    """``[job() for job in jobs]``, the jobs in threads at once where
+    :func:`compiles_concurrently` (each with the caller's JAX settings), else one after the
+    other. For independent compilations; the first job's exception, if any, is raised after all
+    have ended."""
+    if len(jobs) < 2 or not compiles_concurrently():
+        return [job() for job in jobs]
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    with ThreadPoolExecutor(len(jobs), thread_name_prefix="dqjax-compile-job") as pool:
+        futures = [pool.submit(in_callers_context(job)) for job in jobs]
+    return [f.result() for f in futures]
+
+
+# --------------------------------------------------------------------------------------------
+# Worker processes pinned to cores
 
 
 class WorkerError(RuntimeError):

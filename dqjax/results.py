@@ -23,7 +23,7 @@ import itertools
 import math
 import statistics
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from dqjax import defaults, dq
-from dqjax._numerics import in_blocks
+from dqjax._numerics import fusion_boundaries, in_blocks
 from dqjax.controllers import CONTROLLERS, Controller, gain_table, get_controller
 from dqjax.errors import InputError, InputTypeError
 from dqjax.loop import metric_names, rollout, split_plant_options
@@ -279,9 +279,11 @@ DESCRIPTOR_GEOMETRY = ("theta_0", "d_0", "dist_0", "axis_distance", "pitch", "sc
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
+@fusion_boundaries(True, accelerator=True)  # once per chunk: a faster GPU compile matters more
 def _trial_geometry(model, q0, goal_final) -> dict:
     """The initial error screw ``q̂_d ∘ q̂_0*`` of the trials and its geometry
-    (:func:`_screw_descriptors`)."""
+    (:func:`_screw_descriptors`). Traced with fusion boundaries on accelerators too, as the
+    sampler's IK (``dqjax.trials._ik_loop``): XLA:GPU's fusion pass is most of a GPU compile."""
     from dqjax.kinematics import forward_kinematics  # noqa: PLC0415
 
     pose0 = forward_kinematics(model, q0)
@@ -400,6 +402,7 @@ def _sigma_min(model, q: np.ndarray, block: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
+@fusion_boundaries(True, accelerator=True)  # as _trial_geometry
 def _sigma_min_program(model, q):
     from dqjax.kinematics import geometric_jacobian  # noqa: PLC0415
 
@@ -672,7 +675,14 @@ def evaluate(
     # rows, the trial descriptors on the trials those rows hold, the failure causes' Jacobians on
     # ``chunk_size`` table rows (a sweep's chunks, its last one included, then compile once).
     trial_block = max(1, int(chunk_size) // (len(pairs) * len(plants_))) if pad else None
-    desc = _descriptors(model, trials, q0.dtype, trial_block)
+    # compile_only: the programs' compilations, independent of each other, run side by side
+    # where there are the cores (dqjax.parallel.run_concurrently)
+    compile_jobs: list[Callable[[], Any]] = []
+    if compile_only:
+        compile_jobs.append(functools.partial(_descriptors, model, trials, q0.dtype, trial_block))
+        desc = {}
+    else:
+        desc = _descriptors(model, trials, q0.dtype, trial_block)
     seed_value = -1 if seed is None else int(seed)
     pool = _worker_pool(workers, model, q0.dtype)
     # One compiled program per plant structure: every controller, gain setting and plant
@@ -708,16 +718,23 @@ def evaluate(
             ]  # fmt: skip
             size = int(chunk_size) if pad else min(int(chunk_size), len(rows) * n)
             kw = dict(run_kwargs, plant=(plant_obj.name, dict(plant_obj.options)))
-            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool, compile_only)
-            if m is None:
+            if compile_only:
+                compile_jobs.append(
+                    functools.partial(_run_chunks, model, laws, rows, q0, goal, size, kw, False,
+                                      None, compile_only=True)
+                )  # fmt: skip
                 continue
+            m = _run_chunks(model, laws, rows, q0, goal, size, kw, progress, pool)
+            assert m is not None  # computed (not compile-only)
             for r, key in enumerate(keys):
                 metrics_of[key] = {k: v[r * n : (r + 1) * n] for k, v in m.items()}
     if compile_only:  # and the failure causes' Jacobians, on their block's shape
-        rows_total = n * len(pairs) * len(plants_)
-        _sigma_min(
-            model, np.zeros((1, int(model.n_joints))), int(chunk_size) if pad else rows_total
-        )
+        block = int(chunk_size) if pad else n * len(pairs) * len(plants_)
+        q_any = np.zeros((1, int(model.n_joints)))
+        compile_jobs.append(functools.partial(_sigma_min, model, q_any, block))
+        from dqjax.parallel import run_concurrently  # noqa: PLC0415
+
+        run_concurrently(compile_jobs)
         return None
     for j, ((pname, _), pcols) in enumerate(zip(plants_, plant_cols, strict=True)):
         for i, (c, g) in enumerate(pairs):

@@ -741,18 +741,13 @@ def evaluate_chunk_rollout(cfg: SweepConfig, ctx: SweepContext, start: int, stop
     return res.table
 
 
-COMPILE_AHEAD_MIN_CORES = 4
-"""Cores from which a sweep compiles its chunk programs while it draws the trials. Measured on
-the 2-core CPU (the 64-trial sweep of ``benchmarks/bench_sweep.py --job small``, cold): 32.6 s
-with, 28.2 s without: XLA's CPU compiler already uses both cores, and two compilations at once
-slowed each other by ~2.4×. Machines with more cores (GPU hosts) are where it can pay; A/B there
-with ``bench_sweep.py --no-compile-ahead``."""
-
-
 def _compile_ahead_pays() -> bool:
-    from dqjax.parallel import available_cores  # noqa: PLC0415
+    """The chunk programs compile while the trials are drawn where there are the cores for it
+    (:func:`dqjax.parallel.compiles_concurrently`; A/B with ``bench_sweep.py
+    --no-compile-ahead``)."""
+    from dqjax.parallel import compiles_concurrently  # noqa: PLC0415
 
-    return len(available_cores()) >= COMPILE_AHEAD_MIN_CORES
+    return compiles_concurrently()
 
 
 OVERLAP_CHUNKS = 2
@@ -772,25 +767,11 @@ def _overlap_pays() -> bool:
 
 
 def _in_callers_context(fn):
-    """``fn`` wrapped to run in another thread with this thread's JAX settings (``x64`` and the
-    default device are per-thread context settings in JAX)."""
-    import contextlib  # noqa: PLC0415
-    import functools  # noqa: PLC0415
+    """:func:`dqjax.parallel.in_callers_context` (a seam: ``bench_sweep.py`` times the chunks'
+    threads through it)."""
+    from dqjax.parallel import in_callers_context  # noqa: PLC0415
 
-    import jax  # noqa: PLC0415
-
-    x64 = bool(getattr(jax.config, "jax_enable_x64", False))
-    device = getattr(jax.config, "jax_default_device", None)
-
-    @functools.wraps(fn)
-    def run(*args, **kwargs):
-        with contextlib.ExitStack() as stack:
-            if device is not None:
-                stack.enter_context(jax.default_device(device))
-            stack.enter_context(jax.enable_x64(x64))
-            return fn(*args, **kwargs)
-
-    return run
+    return in_callers_context(fn)
 
 
 class _CompileAhead:

@@ -23,11 +23,13 @@ class _Compiles(logging.Handler):
     def __init__(self):
         super().__init__(logging.DEBUG)
         self.names: list[str] = []
+        self.threads: dict[str, set[str]] = {}  # program -> the threads that compiled it
 
     def emit(self, record):
         m = _FINISHED.search(record.getMessage())
         if m:
             self.names.append(m.group(1))
+            self.threads.setdefault(m.group(1), set()).add(record.threadName)
 
 
 def _dqjax_functions() -> set[str]:
@@ -40,7 +42,14 @@ def _dqjax_functions() -> set[str]:
     return names
 
 
-def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path, monkeypatch):
+@pytest.mark.parametrize("concurrent", [False, True], ids=["one-by-one", "side-by-side"])
+def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(
+    tmp_path, monkeypatch, concurrent
+):
+    """Also with the compile-ahead's programs compiled side by side in threads (as on a machine
+    of many cores: ``dqjax.parallel.run_concurrently``)."""
+    from dqjax import parallel
+
     cfg = config.from_mapping(
         {
             "controllers": ["proportional", "sjoberg", "decoupled"],
@@ -69,6 +78,7 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
     # cores: every program still compiles once)
     monkeypatch.setattr(sweep, "evaluate_chunk_rollout", evaluate_chunk)
     monkeypatch.setattr(sweep, "_compile_ahead_pays", lambda: True)
+    monkeypatch.setattr(parallel, "compiles_concurrently", lambda: concurrent)
     # JAX logs every compilation at DEBUG level (``jax.log_compiles`` only raises the level, and
     # only in its own thread: the sweep compiles in a second one)
     level, propagate = logger.level, logger.propagate
@@ -88,6 +98,13 @@ def test_a_sweep_of_3_controllers_x_2_gains_compiles_each_program_once(tmp_path,
     assert rollouts == 1, counts  # six settings, three laws: one compiled rollout
     assert max(ours.values()) == 1, ours
     assert len(per_chunk) == 2 and per_chunk[1] == [], per_chunk  # the shorter chunk: nothing
+    # side by side: the rollout and the descriptors were compiled in their own threads
+    rollout = "_core_static" if counts["_core_static"] else "_sharded"
+    where = {handler.threads[name].pop() for name in ("_trial_geometry", rollout)}
+    if concurrent:
+        assert len(where) == 2 and all(t.startswith("dqjax-compile-job") for t in where), where
+    else:
+        assert where == {"dqjax-compile-ahead"}, where
 
 
 @pytest.mark.parametrize("ahead", [True, False], ids=["compiled-ahead", "first-chunk-alone"])
