@@ -2,7 +2,8 @@
 # Device calls of the GPU sessions: the fused kernel's tests, the before/after of the hot loop, the MJX
 # plant, the fused kernel against the XLA path, the sweeps, the rooflines and the default loop's
 # compile times (compileprobe), the sampler's programs (sampler, samplernow, samplertrace) and
-# fusion boundaries on the GPU (boundaries, boundaries1m, sweepeverywhere); PARTS picks
+# fusion boundaries on the GPU (boundaries, boundaries1m, sweepeverywhere), the paper sweep of
+# an earlier checkout in .base/ (sweepbase); PARTS picks
 # (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
@@ -35,6 +36,9 @@ has kernel && for c in proportional decoupled; do
 done
 has sweep && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
   --out "$OUT/sweep_paper_gpu.json"
+# The same with the code of .base/ (an earlier checkout's dqjax/ and benchmarks/), before/after.
+has sweepbase && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
+  --root .base --out "$OUT/sweep_paper_gpu_base.json"
 # The paper sweep with optimization barriers in the rollout too (a faster compile, a slower run).
 has sweepeverywhere && run 150 benchmarks/bench_sweep.py --job paper --device gpu --runs cold,warm \
   --out "$OUT/sweep_paper_gpu_everywhere.json" --extra --fusion-boundaries everywhere
