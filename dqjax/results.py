@@ -847,14 +847,31 @@ def median_ci(x, confidence: float = 0.95) -> tuple[float, float, float]:
     """Median and its distribution-free interval at ``confidence`` (order statistics at the
     normal approximation of the binomial ranks ``n/2 ∓ z √n / 2``); NaN for no finite value."""
     x = np.asarray(x, float)
-    x = np.sort(x[np.isfinite(x)])
+    return _median_ci_sorted(np.sort(x[np.isfinite(x)]), confidence)
+
+
+def _median_ci_sorted(x: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """:func:`median_ci` of finite values ``x`` already sorted."""
     n = len(x)
     if n == 0:
         return (math.nan, math.nan, math.nan)
     z = _z(confidence)
     lo = int(math.floor(n / 2 - z * math.sqrt(n) / 2))
     hi = int(math.ceil(n / 2 + z * math.sqrt(n) / 2))
-    return (float(np.median(x)), float(x[max(lo, 0)]), float(x[min(hi, n - 1)]))
+    # np.median's value: the middle one, or the mean of the two middle ones
+    median = float(x[n // 2]) if n % 2 else float((x[n // 2 - 1] + x[n // 2]) / 2)
+    return (median, float(x[max(lo, 0)]), float(x[min(hi, n - 1)]))
+
+
+def _sorted_quantile(x: np.ndarray, q: float) -> float:
+    """``np.quantile(x, q)`` (its default, linear interpolation between order statistics, with
+    numpy's rounding) of ``x`` already sorted, without the partition ``np.quantile`` does
+    again: the summary sorts each metric once for its median, interval and quartiles."""
+    h = (len(x) - 1) * q
+    i = int(math.floor(h))
+    a, b, t = x[i], x[min(i + 1, len(x) - 1)], h - i
+    # numpy's lerp: from the nearer end, so that t = 1 gives b exactly
+    return float(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)
 
 
 def kaplan_meier(
@@ -997,8 +1014,12 @@ def summarize(
         for m in metrics:
             rows_m = g["_converged"] if m == "t_converge" else g["_stat"]
             x = g.loc[rows_m, m].to_numpy(dtype=float)
-            med, m_lo, m_hi = median_ci(x, confidence)
-            if x.size:
+            finite = np.sort(x[np.isfinite(x)])  # once, for every order statistic below
+            med, m_lo, m_hi = _median_ci_sorted(finite, confidence)
+            if finite.size == x.size and x.size:
+                q25, q75 = _sorted_quantile(finite, 0.25), _sorted_quantile(finite, 0.75)
+                mean = float(np.mean(x))
+            elif x.size:  # as numpy's, which a non-finite value makes NaN (or ±inf)
                 q25, q75 = np.quantile(x, [0.25, 0.75])
                 mean = float(np.mean(x))
             else:

@@ -32,13 +32,14 @@ depend on the number of workers.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -308,16 +309,58 @@ def _barrier(name: str, count: int) -> None:
 # The sweep
 
 
-def _order(table: pd.DataFrame, cfg: SweepConfig) -> pd.DataFrame:
+def _sort_keys(table: pd.DataFrame, cfg: SweepConfig) -> list[np.ndarray]:
+    """The merged table's order, most significant first: the controller as listed in
+    ``cfg.controllers``, the setting, the trial."""
     ctrl_rank = {c: i for i, c in enumerate(cfg.controllers)}
-    key = table["controller"].map(ctrl_rank)
-    cols = ["_c", "setting_index", "trial"] if "setting_index" in table else ["_c", "trial"]
-    return (
-        table.assign(_c=key)
-        .sort_values(cols, kind="stable")
-        .drop(columns="_c")
-        .reset_index(drop=True)
-    )
+    rank = table["controller"].map(ctrl_rank).fillna(len(ctrl_rank))  # others last
+    keys = [rank.to_numpy(np.int64)]
+    if "setting_index" in table:
+        keys.append(table["setting_index"].to_numpy(np.int64))
+    return [*keys, table["trial"].to_numpy(np.int64)]
+
+
+def _order(table: pd.DataFrame, cfg: SweepConfig) -> pd.DataFrame:
+    """``table`` sorted (stably) into the sweep's order (:func:`_sort_keys`)."""
+    order = np.lexsort(_sort_keys(table, cfg)[::-1])  # lexsort: last key most significant
+    return table.take(order).reset_index(drop=True)
+
+
+MERGE_MAX_RUNS = 10_000
+"""Runs per chunk table above which :func:`_merge` sorts instead (a sweep's chunk has one run
+per setting)."""
+
+
+def _merge(tables: Sequence[pd.DataFrame], cfg: SweepConfig) -> pd.DataFrame:
+    """The chunks' tables (in chunk order) as one table in the sweep's order.
+
+    A chunk's rows are runs of one setting, each in trial order, and chunks hold disjoint trial
+    spans: the merged table is those runs put in order and concatenated, one copy of the rows.
+    Concatenating and then sorting moved every row twice, the second time by a gather (11 s of
+    a million-goal sweep's 7·10⁶ rows). Tables that are not made of such runs (keys repeated or
+    interleaved) are concatenated and sorted (:func:`_order`), with the same result."""
+    runs = []  # (keys of the first row, last trial, table, start, stop)
+    for t_index, table in enumerate(tables):
+        if not len(table):
+            continue
+        *group, trial = _sort_keys(table, cfg)
+        breaks = np.diff(trial) <= 0  # a new run where the setting changes or trials restart
+        for g in group:
+            breaks |= np.diff(g) != 0
+        if breaks.sum() > MERGE_MAX_RUNS:  # not a sweep chunk's few runs
+            return _order(pd.concat(list(tables), ignore_index=True), cfg)
+        edges = [0, *(np.flatnonzero(breaks) + 1).tolist(), len(table)]
+        for a, b in itertools.pairwise(edges):
+            first = tuple(int(g[a]) for g in group)
+            runs.append((first, int(trial[a]), int(trial[b - 1]), t_index, a, b))
+    runs.sort(key=lambda r: (r[0], r[1]))
+    disjoint = all(
+        prev[0] != nxt[0] or prev[2] < nxt[1] for prev, nxt in itertools.pairwise(runs)
+    )  # fmt: skip
+    if not disjoint:
+        return _order(pd.concat(list(tables), ignore_index=True), cfg)
+    pieces = [tables[t].iloc[a:b] for *_, t, a, b in runs]
+    return pd.concat(pieces, ignore_index=True) if pieces else pd.DataFrame()
 
 
 def run_sweep(
@@ -538,23 +581,19 @@ def _run_locked(
                 if t is not None:
                     tables[i] = t
     complete = len(tables) == n_chunks
-    if tables:
-        merged = pd.concat([tables[i] for i in sorted(tables)], ignore_index=True)
-        merged = _order(merged, cfg)
-    else:
-        merged = pd.DataFrame()
+    merged = _merge([tables[i] for i in sorted(tables)], cfg) if tables else pd.DataFrame()
     files: list[Path] = [out / CONFIG_FILE] + [chunk_path(out, i) for i in sorted(tables)]
     if not complete:
         log(f"stopped after {len(tables)} of {n_chunks} chunks; run again with --resume to finish")
         return SweepResult(merged, pd.DataFrame(), out, tuple(files), False)
-    summary = summarize(merged)
     from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
-    # The merged table is written in a thread while the figures are drawn (pyarrow writes without
-    # Python's lock); COMPLETE waits for both.
+    # The merged table is written in a thread while the summary and the figures are computed
+    # (pyarrow writes without Python's lock); COMPLETE waits for both.
     figure_files: list[Path] = []
     with ThreadPoolExecutor(1, thread_name_prefix="dqjax-results") as writer:
         table_written = writer.submit(_write_parquet_atomic, merged, out / RESULTS_FILE)
+        summary = summarize(merged)
         tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
         summary.to_csv(tmp, index=False)
         os.replace(tmp, out / SUMMARY_FILE)

@@ -252,6 +252,26 @@ def test_summary_intervals_match_scipy():
     assert 0.94 < coverage < 0.97
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 401])
+@pytest.mark.parametrize("non_finite", [None, np.inf, np.nan])
+def test_summary_quartiles_and_mean_are_numpys(n, non_finite):
+    """The summary's median, quartiles and mean (order statistics of one sort) equal numpy's
+    ``median``/``quantile``/``mean`` of the same rows, non-finite values as numpy treats them
+    (the median and its interval over the finite values)."""
+    rng = np.random.default_rng(n)
+    x = rng.lognormal(size=n)
+    if non_finite is not None:
+        x[rng.integers(n)] = non_finite
+    table = pd.DataFrame({"controller": "proportional", "converged": True, "joint_travel": x})
+    s = results.summarize(table).iloc[0]
+    finite = x[np.isfinite(x)]
+    np.testing.assert_array_equal(
+        [s["joint_travel_median"], s["joint_travel_q25"], s["joint_travel_q75"]],
+        [np.median(finite) if finite.size else np.nan, *np.quantile(x, [0.25, 0.75])],
+    )
+    assert s["joint_travel_mean"] == np.mean(x) or np.isnan(np.mean(x))
+
+
 def test_summary_handles_empty_groups():
     table = pd.DataFrame(
         {
@@ -299,3 +319,49 @@ def test_fusion_boundaries_are_a_speed_setting_of_the_sweep():
         config.validate(config.from_mapping({"fusion_boundaries": "gpu"}))
     with pytest.raises(ConfigError, match="fusion_boundaries"):
         config.from_mapping({"fusion_boundaries": True})
+
+
+def _chunk_tables(rng, n_trials=23, chunk=7, controllers=("sjoberg", "proportional"), gains=2):
+    """Chunk tables as a sweep writes them: per chunk, one run per (controller, setting) of the
+    chunk's trials in order; the settings in the chunk as ``evaluate`` lists them."""
+    settings = [(c, g) for c in controllers for g in range(gains)]
+    tables = []
+    for start in range(0, n_trials, chunk):
+        trials = np.arange(start, min(start + chunk, n_trials))
+        rows = [
+            pd.DataFrame({"trial": trials, "controller": c, "setting_index": g,
+                          "x": rng.normal(size=len(trials))})
+            for c, g in settings
+        ]  # fmt: skip
+        tables.append(pd.concat(rows, ignore_index=True))
+    return tables
+
+
+@pytest.mark.parametrize("case", ["sweep-chunks", "interleaved", "repeated-keys", "one-table"])
+def test_merge_equals_concatenating_and_sorting(case, monkeypatch):
+    """``sweep._merge`` (runs of rows put in order) gives the table of the stable sort of the
+    concatenated chunks (``sweep._order``), also where its runs do not apply (trials of two
+    tables interleaved, keys repeated: the sort is done instead) — and the sweep's order is
+    the controllers as configured, then the setting, then the trial."""
+    rng = np.random.default_rng(0)
+    cfg = config.from_mapping({"controllers": ["proportional", "sjoberg"], "out": "x"})
+    tables = _chunk_tables(rng)
+    if case == "interleaved":  # chunk 0 takes odd trials of chunk 1's span
+        tables[0] = tables[0].assign(trial=tables[0]["trial"] * 2 + 1)
+    elif case == "repeated-keys":
+        tables[2] = tables[1].assign(x=rng.normal(size=len(tables[1])))
+    elif case == "one-table":
+        tables = [pd.concat(tables, ignore_index=True).sample(frac=1.0, random_state=1)]
+    sorted_ = []
+    order = sweep._order
+    monkeypatch.setattr(sweep, "_order", lambda t, c: sorted_.append(1) or order(t, c))
+    merged = sweep._merge(tables, cfg)
+    assert bool(sorted_) == (case in ("interleaved", "repeated-keys", "one-table")), case
+    expected = order(pd.concat(tables, ignore_index=True), cfg)
+    pd.testing.assert_frame_equal(merged, expected)
+    # the order itself, from a plain Python sort of the rows' keys (stable: chunk order)
+    rank = {"proportional": 0, "sjoberg": 1}
+    rows = [r for t in tables for r in t.itertuples(index=False)]
+    rows.sort(key=lambda r: (rank[r.controller], r.setting_index, r.trial))
+    assert list(merged["x"]) == [r.x for r in rows]
+    assert len(merged) == sum(len(t) for t in tables)
