@@ -146,7 +146,9 @@ def _child(spec: dict) -> None:
         chunk_files if Path(path).parent.name == "chunks" else merged_file
     )(table, path)
     sweep.summarize = timed("summary", sweep.summarize)
-    sweep._order = timed("merge", sweep._order)  # the merged table's ordering
+    # the merged table: its ordering (earlier checkouts: concatenated, then sorted by _order)
+    merge_name = "_merge" if hasattr(sweep, "_merge") else "_order"
+    setattr(sweep, merge_name, timed("merge", getattr(sweep, merge_name)))
     returned: list[float] = []  # when run_sweep returned (then the CLI prints the summary)
     run_sweep = sweep.run_sweep
 
@@ -309,8 +311,9 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, process
         "device": r["device"],
         "devices": r["devices"],
         "jax": r["jax"],
-        # inside "other": ordering the merged table, the CLI after run_sweep returned (summary
-        # print), and the child's exit (freeing the rows) as the parent sees it
+        # inside "other": merging the chunks' tables (or, before, sorting the concatenated
+        # one), the CLI after run_sweep returned (summary print), and the child's exit
+        # (freeing the rows) as the parent sees it
         "merge_order_s": ph.get("merge", 0.0),
         "after_sweep_s": r["t_end"] - r["t_returned"] if r.get("t_returned") else None,
         "exit_s": t_exit - r["t_end"],

@@ -975,45 +975,53 @@ def summarize(
     if missing:
         raise InputError(f"summarize: columns {missing} not in the table")
     metrics = [m for m in metrics if m in table.columns]
-    # Only the columns read below: copying and grouping all ~90 columns of a large table was
-    # most of the summary's time (a million-goal sweep's 7·10⁶ rows).
-    read = ["valid", "diverged", "converged", "t_converge", "steps", "dt", "failure", *metrics]
-    t = table[list(dict.fromkeys([*by, *(c for c in read if c in table.columns)]))].copy()
-    valid = t["valid"].astype(bool) if "valid" in t else pd.Series(True, index=t.index)
-    diverged = t["diverged"].astype(bool) if "diverged" in t else pd.Series(False, index=t.index)
-    t["_stat"] = valid & ~diverged
-    t["_invalid"] = ~valid
-    t["_diverged"] = valid & diverged
-    t["_converged"] = t["_stat"] & t["converged"].astype(bool)
+    n_rows = len(table)
+
+    def flag(name, default):
+        return table[name].to_numpy(bool) if name in table else np.full(n_rows, default)
+
+    # Per-row arrays, then each group's rows by index (contiguous groups, as in a sweep's table,
+    # by slice): copying the columns and splitting them into group frames was most of the
+    # summary's time in a million-goal sweep (7·10⁶ rows), much of it the first touch of the
+    # copies' memory.
+    valid, diverged = flag("valid", True), flag("diverged", False)
+    stat = valid & ~diverged
+    converged = stat & flag("converged", False) if "converged" in table else np.zeros(n_rows, bool)
+    t_conv = table["t_converge"].to_numpy(float) if "t_converge" in table else None
+    horizon = _horizon(table) if t_conv is not None and {"steps", "dt"} <= set(table) else None
+    fail_codes = fail_names = None
+    if "failure" in table:
+        fail_codes, fail_names = pd.factorize(table["failure"], use_na_sentinel=True)
+    values = {m: table[m].to_numpy(float) for m in metrics}
     rows = []
-    groups = t.groupby(by, sort=False, dropna=False) if by else [((), t)]
-    for key, g in groups:
-        key = key if isinstance(key, tuple) else (key,)
+    for key, idx in _group_rows(table, by):
         row: dict[str, Any] = dict(zip(by, key, strict=True))
-        n_all = len(g)
-        n_conv = int(g["_converged"].sum())
+        conv_g, stat_g = converged[idx], stat[idx]
+        n_all = len(conv_g)
+        n_conv = int(conv_g.sum())
         lo, hi = wilson_interval(n_conv, n_all, confidence)
         row.update(
             n_trials=n_all,
-            n_invalid=int(g["_invalid"].sum()),
-            n_diverged=int(g["_diverged"].sum()),
+            n_invalid=int((~valid[idx]).sum()),
+            n_diverged=int((valid[idx] & diverged[idx]).sum()),
             n_converged=n_conv,
             success_rate=n_conv / n_all if n_all else math.nan,
             success_lo=float(lo),
             success_hi=float(hi),
         )
-        if "t_converge" in g:
-            horizon = _horizon(g)
-            converged_t = np.where(g["_converged"], g["t_converge"].to_numpy(float), horizon)
-            km = km_median(converged_t, g["_converged"].to_numpy(bool), confidence)
+        if t_conv is not None:
+            horizon_g = _horizon(table.iloc[idx]) if horizon is None else horizon[idx]
+            converged_t = np.where(conv_g, t_conv[idx], horizon_g)
+            km = km_median(converged_t, conv_g, confidence)
             row.update(t_converge_km_median=km[0], t_converge_km_lo=km[1], t_converge_km_hi=km[2])
-        if "failure" in g:
-            counts = g["failure"].value_counts()
-            row.update({f"n_{c}": int(counts.get(c, 0)) for c in FAILURES[1:]})
-        row["n_stat"] = int(g["_stat"].sum())
+        if fail_codes is not None and fail_names is not None:
+            codes = fail_codes[idx]
+            counts = np.bincount(codes[codes >= 0], minlength=len(fail_names))
+            of = dict(zip(fail_names, counts.tolist(), strict=True))
+            row.update({f"n_{c}": int(of.get(c, 0)) for c in FAILURES[1:]})
+        row["n_stat"] = int(stat_g.sum())
         for m in metrics:
-            rows_m = g["_converged"] if m == "t_converge" else g["_stat"]
-            x = g.loc[rows_m, m].to_numpy(dtype=float)
+            x = values[m][idx][conv_g if m == "t_converge" else stat_g]
             finite = np.sort(x[np.isfinite(x)])  # once, for every order statistic below
             med, m_lo, m_hi = _median_ci_sorted(finite, confidence)
             if finite.size == x.size and x.size:
@@ -1036,6 +1044,26 @@ def summarize(
             )
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _group_rows(table: pd.DataFrame, by: list[str]):
+    """``(key tuple, rows)`` of each group of ``table`` by the columns ``by``, in order of first
+    appearance (as ``groupby(by, sort=False, dropna=False)``): ``rows`` a slice where the group's
+    rows are contiguous, else their indices."""
+    if not by:
+        yield (), slice(0, len(table))
+        return
+    if not len(table):
+        return
+    number = table.groupby(by, sort=False, dropna=False).ngroup().to_numpy()
+    order = np.argsort(number, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(number[order]) != 0])
+    ends = [*starts[1:].tolist(), len(order)]
+    keys = table[by].iloc[order[starts]].itertuples(index=False, name=None)
+    for key, a, b in zip(keys, starts.tolist(), ends, strict=True):
+        first, last = int(order[a]), int(order[b - 1])
+        contiguous = last - first == b - a - 1 and bool(np.all(np.diff(order[a:b]) == 1))
+        yield key, slice(first, last + 1) if contiguous else order[a:b]
 
 
 def _horizon(g: pd.DataFrame) -> np.ndarray:

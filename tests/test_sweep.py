@@ -272,6 +272,47 @@ def test_summary_quartiles_and_mean_are_numpys(n, non_finite):
     assert s["joint_travel_mean"] == np.mean(x) or np.isnan(np.mean(x))
 
 
+@pytest.mark.parametrize("shuffled", [False, True], ids=["contiguous-groups", "interleaved"])
+def test_summary_groups_match_a_pandas_groupby(shuffled):
+    """Each group's counts, Kaplan–Meier median and metric medians equal those computed from a
+    plain ``pandas`` groupby (first-appearance order, a missing key its own group), whether a
+    group's rows are contiguous (a sweep's table) or interleaved with other groups'."""
+    rng = np.random.default_rng(7)
+    n = 600
+    table = pd.DataFrame(
+        {
+            "controller": rng.choice(["a", "b", "c"], n),
+            "plant": rng.choice(["ideal", None], n),
+            "valid": rng.random(n) < 0.9,
+            "diverged": rng.random(n) < 0.05,
+            "converged": rng.random(n) < 0.6,
+            "t_converge": rng.exponential(1.0, n),
+            "steps": 100,
+            "dt": 0.02,
+            "failure": rng.choice(["none", "singular", "timeout"], n),
+            "joint_travel": rng.lognormal(size=n),
+        }
+    )
+    if not shuffled:
+        table = table.sort_values(["controller", "plant"], kind="stable", na_position="last")
+        table = table.reset_index(drop=True)
+    s = results.summarize(table, by=["controller", "plant"])
+    groups = list(table.groupby(["controller", "plant"], sort=False, dropna=False))
+    assert len(s) == len(groups)
+    for (key, g), (_, row) in zip(groups, s.iterrows(), strict=True):
+        assert (row["controller"], row["plant"]) == key or (
+            row["controller"] == key[0] and pd.isna(row["plant"]) and pd.isna(key[1])
+        )
+        ok = g["valid"] & ~g["diverged"]
+        conv = ok & g["converged"]
+        assert row["n_trials"] == len(g) and row["n_converged"] == conv.sum()
+        assert row["n_invalid"] == (~g["valid"]).sum() and row["n_stat"] == ok.sum()
+        assert row["n_singular"] == (g["failure"] == "singular").sum()
+        assert row["joint_travel_median"] == np.median(g.loc[ok, "joint_travel"])
+        km = results.km_median(np.where(conv, g["t_converge"], 2.0), conv.to_numpy())
+        assert row["t_converge_km_median"] == km[0]
+
+
 def test_summary_handles_empty_groups():
     table = pd.DataFrame(
         {
