@@ -400,6 +400,10 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.child:
         _child(json.loads(args.child))
+        from dqjax import cli  # noqa: PLC0415
+
+        if hasattr(cli, "exit_process"):  # the process ends as the dqjax command's does
+            cli.exit_process(0)
         return
     job_args = job_arguments(args.job) + ["--device", args.device]
     if args.trials:

@@ -505,9 +505,28 @@ def setup_process() -> None:
 
 
 def entry() -> int:
-    """The ``dqjax`` console script: :func:`setup_process`, then :func:`main`."""
+    """The ``dqjax`` console script: :func:`setup_process`, then :func:`main`, then
+    :func:`exit_process` with its status."""
     setup_process()
-    return main()
+    exit_process(main())
+    return 0  # not reached
+
+
+def exit_process(status: int) -> None:
+    """End a command-line process with ``status``: flush the standard streams, run the ``atexit``
+    handlers (logging, JAX's distributed client, ...), then ``os._exit``. What this skips is the
+    interpreter's own teardown — freeing every module and the XLA runtime — which took
+    0.35–0.55 s after a sweep on the 2-core CPU (a tenth of ``make demo``'s warm run) and has no
+    effect outside the process: every file the commands write is closed (atomic writes)."""
+    import atexit  # noqa: PLC0415
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing left to flush
+            pass
+    os._exit(int(status) if isinstance(status, int) else 1)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -563,4 +582,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(entry())
+    entry()

@@ -23,7 +23,6 @@ Options: ``python -m dqjax.demo [--trials N] [--out DIR] [--device cpu|gpu|auto]
 from __future__ import annotations
 
 import argparse
-import sys
 
 from dqjax import cli
 
@@ -77,4 +76,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.exit_process(main())

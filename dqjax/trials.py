@@ -395,10 +395,26 @@ def _ik_blocks(chain, seeds, goal, iterations, tol, sphere, block):
     depend on the others (a converged seed stops moving; the loop ends when every row has, or
     after ``iterations``), so blocking changes nothing but the shape."""
 
+    from dqjax.parallel import split_over_devices  # noqa: PLC0415
+
     def run(s, g):
-        return _ik_rows(chain, jnp.asarray(s), jnp.asarray(g), iterations, *tol, *sphere)
+        args = (jnp.asarray(s), jnp.asarray(g), iterations, *tol, *sphere)
+        # the rows split over the local devices (both cores of a CPU, every GPU): the IK is
+        # element-wise over rows, one device would leave the others idle
+        out = split_over_devices(_IKRows(chain), args, s.shape[0])
+        return _ik_rows(chain, *args) if out is None else out
 
     return in_blocks(run, block, seeds, goal)
+
+
+@dataclasses.dataclass(frozen=True)
+class _IKRows:
+    """:func:`_ik_rows` of one chain, hashable by the chain (``split_over_devices``' ``fn``)."""
+
+    chain: Any
+
+    def __call__(self, *args):
+        return _ik_rows(self.chain, *args)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))

@@ -177,6 +177,21 @@ def test_console_script_help_and_error():
     assert "trials" in res.stderr
 
 
+def test_exit_process_flushes_runs_atexit_and_keeps_the_status():
+    """The command line ends with ``cli.exit_process`` (``os._exit`` after the ``atexit``
+    handlers, skipping the interpreter's teardown): buffered output still arrives whole through
+    a pipe, the handlers run, and the status is the process's."""
+    code = (
+        "import atexit, sys; from dqjax import cli; "
+        "atexit.register(lambda: print('atexit ran', file=sys.stderr)); "
+        "print('x' * 200000, end=''); sys.stderr.write('err'); cli.exit_process(3)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 3
+    assert res.stdout == "x" * 200000
+    assert res.stderr.startswith("err") and "atexit ran" in res.stderr
+
+
 def test_config_dataclass_matches_the_cli_options():
     """Every setting of SweepConfig can be given on the command line."""
     parser = cli.build_parser()
