@@ -1055,7 +1055,13 @@ def _group_rows(table: pd.DataFrame, by: list[str]):
         return
     if not len(table):
         return
-    number = table.groupby(by, sort=False, dropna=False).ngroup().to_numpy()
+    # a sweep's table holds ~20 configuration columns of which 2-3 vary: grouping by the
+    # constant ones too factorised every one of them (most of the grouping's time)
+    varying = [c for c in by if not _is_constant(table[c])]
+    if not varying:
+        yield tuple(table[by].iloc[0]), slice(0, len(table))
+        return
+    number = table.groupby(varying, sort=False, dropna=False).ngroup().to_numpy()
     order = np.argsort(number, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(number[order]) != 0])
     ends = [*starts[1:].tolist(), len(order)]
@@ -1064,6 +1070,15 @@ def _group_rows(table: pd.DataFrame, by: list[str]):
         first, last = int(order[a]), int(order[b - 1])
         contiguous = last - first == b - a - 1 and bool(np.all(np.diff(order[a:b]) == 1))
         yield key, slice(first, last + 1) if contiguous else order[a:b]
+
+
+def _is_constant(column: pd.Series) -> bool:
+    """Whether every value of ``column`` equals its first (missing values equal each other, as
+    in a ``groupby`` with ``dropna=False``)."""
+    first = column.iloc[0]
+    if pd.isna(first):
+        return bool(column.isna().all())
+    return bool((column == first).fillna(False).all())
 
 
 def _horizon(g: pd.DataFrame) -> np.ndarray:

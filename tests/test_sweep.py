@@ -291,18 +291,19 @@ def test_summary_groups_match_a_pandas_groupby(shuffled):
             "dt": 0.02,
             "failure": rng.choice(["none", "singular", "timeout"], n),
             "joint_travel": rng.lognormal(size=n),
+            "tau": np.where(np.arange(n) == 17, np.nan, 0.02),  # constant but for one row
         }
     )
     if not shuffled:
         table = table.sort_values(["controller", "plant"], kind="stable", na_position="last")
         table = table.reset_index(drop=True)
-    s = results.summarize(table, by=["controller", "plant"])
-    groups = list(table.groupby(["controller", "plant"], sort=False, dropna=False))
+    by = ["controller", "plant", "dt", "tau"]  # dt constant: no group of its own
+    s = results.summarize(table, by=by)
+    groups = list(table.groupby(by, sort=False, dropna=False))
     assert len(s) == len(groups)
     for (key, g), (_, row) in zip(groups, s.iterrows(), strict=True):
-        assert (row["controller"], row["plant"]) == key or (
-            row["controller"] == key[0] and pd.isna(row["plant"]) and pd.isna(key[1])
-        )
+        same = [(a == b) or (pd.isna(a) and pd.isna(b)) for a, b in zip(row[by], key, strict=True)]
+        assert all(same), (key, tuple(row[by]))
         ok = g["valid"] & ~g["diverged"]
         conv = ok & g["converged"]
         assert row["n_trials"] == len(g) and row["n_converged"] == conv.sum()
