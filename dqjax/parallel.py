@@ -50,6 +50,9 @@ __all__ = [
     "WorkerError",
     "enable_compilation_cache",
     "compilation_cache_dir",
+    "compiles_concurrently",
+    "run_concurrently",
+    "in_callers_context",
 ]
 
 
