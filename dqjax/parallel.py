@@ -340,16 +340,35 @@ def in_callers_context(fn: Callable) -> Callable:
 
 def run_concurrently(jobs: Sequence[Callable[[], Any]]) -> list:
     """``[job() for job in jobs]``, the jobs in threads at once where
-    :func:`compiles_concurrently` (each with the caller's JAX settings), else one after the
-    other. For independent compilations; the first job's exception, if any, is raised after all
-    have ended."""
+    :func:`compiles_concurrently` (each with the caller's JAX settings; the first failing job's
+    exception is raised once all have ended), else one after the other (stopping at the first
+    that fails). For independent compilations."""
     if len(jobs) < 2 or not compiles_concurrently():
         return [job() for job in jobs]
-    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+    import threading  # noqa: PLC0415
 
-    with ThreadPoolExecutor(len(jobs), thread_name_prefix="dqjax-compile-job") as pool:
-        futures = [pool.submit(in_callers_context(job)) for job in jobs]
-    return [f.result() for f in futures]
+    results: list = [None] * len(jobs)
+    errors: list[BaseException | None] = [None] * len(jobs)
+
+    def run(i, job):
+        try:
+            results[i] = job()
+        except BaseException as exc:  # noqa: BLE001  (raised below, in the caller's thread)
+            errors[i] = exc
+
+    target = in_callers_context(run)
+    threads = [
+        threading.Thread(target=target, args=(i, job), name=f"dqjax-compile-job-{i}")
+        for i, job in enumerate(jobs)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise first
+    return results
 
 
 # --------------------------------------------------------------------------------------------

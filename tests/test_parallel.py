@@ -334,3 +334,38 @@ def test_compilation_cache_folder_and_off_switch(tmp_path, monkeypatch):
         assert jax.config.jax_compilation_cache_dir == folder
     finally:
         jax.config.update("jax_compilation_cache_dir", previous)
+
+
+@pytest.mark.parametrize("concurrent", [False, True])
+def test_run_concurrently_keeps_order_settings_and_errors(monkeypatch, concurrent):
+    """``run_concurrently``: the jobs' results in order; with the cores for it each job in a
+    thread of its own, with the caller's float64 setting (a per-thread JAX setting), and the
+    first failing job's exception raised once all have ended; else in turn, up to a failure."""
+    import threading
+
+    from dqjax import parallel
+
+    monkeypatch.setattr(parallel, "compiles_concurrently", lambda: concurrent)
+    seen, done = [], []
+
+    def job(i):
+        def run():
+            seen.append(threading.current_thread().name)
+            done.append(i)
+            return i, jnp.zeros(1).dtype
+
+        return run
+
+    with jax.enable_x64(True):
+        out = parallel.run_concurrently([job(0), job(1), job(2)])
+    assert [i for i, _ in out] == [0, 1, 2] and all(d == jnp.float64 for _, d in out)
+    assert all(n.startswith("dqjax-compile-job") for n in seen) == concurrent
+    assert len(set(seen)) == (3 if concurrent else 1)
+
+    def fail():
+        raise ValueError("job failed")
+
+    done.clear()
+    with pytest.raises(ValueError, match="job failed"):
+        parallel.run_concurrently([fail, job(1)])
+    assert done == ([1] if concurrent else [])  # in threads the other job still ran
