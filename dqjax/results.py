@@ -865,8 +865,9 @@ def _median_ci_sorted(x: np.ndarray, confidence: float) -> tuple[float, float, f
 
 def _sorted_quantile(x: np.ndarray, q: float) -> float:
     """``np.quantile(x, q)`` (its default, linear interpolation between order statistics, with
-    numpy's rounding) of ``x`` already sorted, without the partition ``np.quantile`` does
-    again: the summary sorts each metric once for its median, interval and quartiles."""
+    numpy's rounding: bit for bit where ``(n − 1) q`` is exact, as for the quartiles) of ``x``
+    already sorted, without the partition ``np.quantile`` does again: the summary sorts each
+    metric once for its median, interval and quartiles."""
     h = (len(x) - 1) * q
     i = int(math.floor(h))
     a, b, t = x[i], x[min(i + 1, len(x) - 1)], h - i
