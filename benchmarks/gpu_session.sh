@@ -3,7 +3,7 @@
 # plant, the fused kernel against the XLA path, the sweeps, the rooflines and the default loop's
 # compile times (compileprobe), the sampler's programs (sampler, samplernow, samplertrace) and
 # fusion boundaries on the GPU (boundaries, boundaries1m, sweepeverywhere), the paper sweep of
-# an earlier checkout in .base/ (sweepbase); PARTS picks
+# an earlier checkout in .base/ (sweepbase), the XLA path's kernels (fusions); PARTS picks
 # (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
@@ -44,6 +44,9 @@ has sweepeverywhere && run 150 benchmarks/bench_sweep.py --job paper --device gp
   --out "$OUT/sweep_paper_gpu_everywhere.json" --extra --fusion-boundaries everywhere
 has million && run 300 benchmarks/bench_sweep.py --job million --device gpu --runs cold \
   --out "$OUT/sweep_million_gpu.json"
+# The XLA path's kernels per step with their operand and output counts, and the optimized HLO.
+has fusions && run 200 benchmarks/roofline.py --loops paper default --controllers proportional \
+  decoupled --xla-only --fusions --hlo-dir "$OUT/hlo" --out "$OUT/roofline_fusions_gpu.json"
 has roofline && run "${ROOFLINE_T:-150}" benchmarks/roofline.py --loops paper default --out "$OUT/roofline_gpu.json"
 # The default loop's first calls with JAX's compile log (2026-12-24: the XLA path compiles in
 # 8.5-10.5 s at any batch, autotuner on or off, the fused kernel for minutes;

@@ -153,6 +153,35 @@ def scan_body_kernels(text: str) -> tuple[int, dict]:
     return sum(best.values()), dict(best)
 
 
+def scan_body_fusions(text: str) -> list[dict]:
+    """Each kernel of the largest while loop's body: its op, operand and output counts (arrays
+    read and written) and, for a fusion, the instructions of its fused computation; the widest
+    first. On a GPU a fusion takes at most a fixed number of operands and outputs, so a step of
+    many separate per-trial arrays (structure of arrays) is split into several kernels."""
+    comps = while_bodies(text)
+    bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", text)
+    body = max((comps.get(b, "") for b in bodies), key=lambda b: sum(kernels_in(b).values()))
+    rows = []
+    for line in body.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (.+?) ([a-z][\w-]*)\((.*)$", line)
+        if not m or m.group(3) not in KERNEL_OPS:
+            continue
+        name, result, op, rest = m.groups()
+        args = rest.split(")", 1)[0] if op != "fusion" else rest[: rest.find("), ")]
+        called = re.search(r"calls=%?([\w.\-]+)", rest)
+        rows.append(
+            {
+                "name": name,
+                "op": op,
+                "kind": (re.search(r"kind=(\w+)", rest) or [None, None])[1],
+                "operands": len(re.findall(r"%[\w.\-]+", args)),
+                "outputs": result.count("[") if result.startswith("(") else 1,
+                "instructions": len(comps.get(called.group(1), "").splitlines()) if called else 0,
+            }
+        )
+    return sorted(rows, key=lambda r: -(r["operands"] + r["outputs"]))
+
+
 def pallas_call_bytes(text: str, batch: int) -> int:
     """Bytes of the Triton custom call's operands and results (per call) in lowered StableHLO."""
     for line in text.splitlines():
@@ -181,6 +210,15 @@ def main(argv=None):
     p.add_argument("--peak-tflops", type=float, default=60.0, help="float32 peak (H100: ~60)")
     p.add_argument("--peak-tbps", type=float, default=3.35, help="HBM bandwidth (H100: 3.35)")
     p.add_argument("--out", default=None)
+    p.add_argument(
+        "--xla-only", action="store_true", help="skip the Pallas kernel (minutes to compile)"
+    )
+    p.add_argument(
+        "--fusions",
+        action="store_true",
+        help="also list the XLA path's kernels per step (operands, outputs, instructions)",
+    )
+    p.add_argument("--hlo-dir", default=None, help="write each loop's optimized HLO text here")
     args = p.parse_args(argv)
     from dqjax.kinematics import panda
     from dqjax.loop.kernel import Pallas
@@ -201,6 +239,9 @@ def main(argv=None):
         cost = cost[0] if isinstance(cost, list) else cost
         rollout_text = R._core_jit.lower(chain, *prep.args, static=prep.static).compile().as_text()
         xla_k, xla_ops = scan_body_kernels(rollout_text)
+        if args.hlo_dir:
+            Path(args.hlo_dir).mkdir(parents=True, exist_ok=True)
+            (Path(args.hlo_dir) / f"rollout_{loop}_{controller}.hlo.txt").write_text(rollout_text)
         flops = counts["arith"] / batch
         xla_bytes = float(cost.get("bytes accessed", 0.0)) / batch
         row = {
@@ -215,6 +256,18 @@ def main(argv=None):
             "xla_kernels_per_step": xla_k,
             "xla_kernel_ops": xla_ops,
         }
+        if args.fusions:
+            row["xla_fusions"] = scan_body_fusions(rollout_text)
+            for f_ in row["xla_fusions"][:25]:  # the widest (all of them in the JSON)
+                print(f"  {loop} {controller} {f_['op']:8s} {f_['kind'] or '':8s} operands "
+                      f"{f_['operands']:4d} outputs {f_['outputs']:4d} instructions "
+                      f"{f_['instructions']:5d}  {f_['name']}")  # fmt: skip
+        if args.xla_only:
+            row["seconds"] = time.perf_counter() - t0
+            rows.append(row)
+            print(f"{loop:8s} {controller:13s} flops/trial-step {flops:7.0f} bytes xla "
+                  f"{xla_bytes:6.0f} kernels/step xla {xla_k}", flush=True)  # fmt: skip
+            continue
         # the pallas program: compiled on a GPU, lowered for CUDA (not compiled) elsewhere
         kprep = _prepare(
             chain, controller, batch, args.steps, Pallas(steps=K, block=args.block), loop=loop
