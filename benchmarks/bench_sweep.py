@@ -9,8 +9,9 @@ attributed to the phase that caused them:
 - ``start_imports``: from spawning the process to the sweep's first line (Python, dqjax, JAX);
 - ``sampling_compile`` / ``sampling_run``: drawing the trials (the screw sampler's IK check);
 - ``rollout_compile`` / ``rollout_run``: the closed-loop rollouts of every chunk;
-- ``table``: trial descriptors, failure causes and the pandas tables of the chunks, the merge
-  and the summary (compilations included: ``table_compile``);
+- ``table``: trial descriptors, failure causes and the pandas tables of the chunks, and the
+  summary where it is not computed beside the figures (``summary_beside_figures``, not part of
+  the sum) (compilations included: ``table_compile``);
 - ``parquet``: the chunk files and ``results.parquet`` (which is written in a thread while the
   figures are drawn: ``parquet_beside_figures``, not part of the sum); ``figures``: the PNGs;
 - ``other``: the rest of the wall time (argument checks, the summary print, process exit).
@@ -159,7 +160,10 @@ def _child(spec: dict) -> None:
             returned.append(time.time())
 
     sweep.run_sweep = run_sweep_timed
-    plotting.sweep_figures = timed("figures", plotting.sweep_figures)
+    # the figures the sweep draws (earlier checkouts: all in one call, after the summary)
+    drawn = ("table_figures", "success_rate_figure")
+    for name in drawn if hasattr(plotting, drawn[0]) else ("sweep_figures",):
+        setattr(plotting, name, timed("figures", getattr(plotting, name)))
     if hasattr(sweep, "_compile_chunk"):  # compiled ahead, in a thread, while sampling
         if spec.get("no_ahead"):  # for an A/B measurement: the thread does nothing
             sweep._compile_chunk = lambda cfg: None
@@ -306,6 +310,8 @@ def _run(job_args, env_extra, out_dir, label, root=ROOT, no_ahead=False, process
         "parquet_s": ph.get("parquet", 0.0) + ph.get("parquet_chunks", 0.0),
         # results.parquet, written in a thread while the figures are drawn (not in the sum)
         "parquet_beside_figures_s": ph.get("thread:parquet", 0.0),
+        # the summary, where computed in a thread beside the figures (not in the sum either)
+        "summary_beside_figures_s": ph.get("thread:summary", 0.0),
         "figures_s": ph.get("figures", 0.0),
         "compile_other_s": cp.get("other", 0.0) + cp.get("figures", 0.0),
         "device": r["device"],

@@ -29,6 +29,8 @@ __all__ = [
     "savefig",
     "ecdf",
     "sweep_figures",
+    "table_figures",
+    "success_rate_figure",
     "plot_error_norms",
     "plot_paths_3d",
     "plot_joint_motion",
@@ -199,13 +201,23 @@ def sweep_figures(table: pd.DataFrame, summary: pd.DataFrame, folder: str | Path
     ``survival.png`` (Kaplan–Meier: the fraction of all trials not yet converged against time,
     with its 95 % band; non-converged trials censored at the horizon), ``path_deviation.png``
     (CDFs of the largest deviation from the screw path and from the straight line: horizon-free),
-    ``joint_travel.png`` (CDF of Σ∫|q̇_i| dt) and ``success_rate.png`` (share of converged
-    trials with 95 % Wilson intervals).
+    ``joint_travel.png`` (CDF of Σ∫|q̇_i| dt) (:func:`table_figures`, from the table alone) and
+    ``success_rate.png`` (share of converged trials with 95 % Wilson intervals, from the summary:
+    :func:`success_rate_figure`).
     """
+    files = table_figures(table, folder)
+    if files:
+        files.append(success_rate_figure(summary, Path(folder) / "success_rate.png"))
+    return files
+
+
+def table_figures(table: pd.DataFrame, folder: str | Path) -> list[Path]:
+    """The figures of :func:`sweep_figures` drawn from the table alone (survival, path deviation,
+    joint travel), so that a sweep can draw them while its summary is computed."""
     folder = Path(folder)
     if len(table) == 0:
         return []
-    files = [
+    return [
         survival_figure(table, folder / "survival.png"),
         _cdf_figure(
             table,
@@ -235,6 +247,11 @@ def sweep_figures(table: pd.DataFrame, summary: pd.DataFrame, folder: str | Path
             "Joint motion",
         ),
     ]
+
+
+def success_rate_figure(summary: pd.DataFrame, path: str | Path) -> Path:
+    """``success_rate.png`` of :func:`sweep_figures`: each setting's share of converged trials
+    with its 95 % Wilson interval (from ``summary``)."""
     labels = [
         f"{r.controller} ({r.setting})" if getattr(r, "setting", "") else r.controller
         for r in summary.itertuples()
@@ -257,8 +274,7 @@ def sweep_figures(table: pd.DataFrame, summary: pd.DataFrame, folder: str | Path
     ax.set_xlabel("converged trials [%] (95 % Wilson interval)")
     ax.set_title(f"Success rate ({int(summary['n_trials'].iloc[0])} trials per setting)")
     ax.grid(axis="x", alpha=0.3)
-    files.append(savefig(fig, folder / "success_rate.png"))
-    return files
+    return savefig(fig, Path(path))
 
 
 # --------------------------------------------------------------------------------------------

@@ -588,19 +588,24 @@ def _run_locked(
         return SweepResult(merged, pd.DataFrame(), out, tuple(files), False)
     from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
-    # The merged table is written in a thread while the summary and the figures are computed
-    # (pyarrow writes without Python's lock); COMPLETE waits for both.
+    # Three jobs at once: the merged table is written (pyarrow, without Python's lock) and the
+    # summary computed (numpy's sorts, without it) in threads, while this thread draws the
+    # figures of the table; the success-rate figure then waits for the summary, COMPLETE for all.
     figure_files: list[Path] = []
-    with ThreadPoolExecutor(1, thread_name_prefix="dqjax-results") as writer:
-        table_written = writer.submit(_write_parquet_atomic, merged, out / RESULTS_FILE)
-        summary = summarize(merged)
-        tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
-        summary.to_csv(tmp, index=False)
-        os.replace(tmp, out / SUMMARY_FILE)
+    with ThreadPoolExecutor(2, thread_name_prefix="dqjax-results") as results_pool:
+        table_written = results_pool.submit(_write_parquet_atomic, merged, out / RESULTS_FILE)
+        summarized = results_pool.submit(summarize, merged)
         if figures:
             from dqjax import plotting  # noqa: PLC0415
 
-            figure_files = plotting.sweep_figures(merged, summary, out / FIGURE_DIR)
+            figure_files = plotting.table_figures(merged, out / FIGURE_DIR)
+        summary = summarized.result()
+        tmp = out / f".{SUMMARY_FILE}.tmp-{os.getpid()}"
+        summary.to_csv(tmp, index=False)
+        os.replace(tmp, out / SUMMARY_FILE)
+        if figure_files:
+            path = out / FIGURE_DIR / "success_rate.png"
+            figure_files.append(plotting.success_rate_figure(summary, path))
         table_written.result()
     files += [out / RESULTS_FILE, out / SUMMARY_FILE, *figure_files]
     files.append(_write_complete(out, n_chunks, len(merged), figures))  # the very last write

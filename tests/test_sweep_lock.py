@@ -163,7 +163,7 @@ def test_a_sweep_killed_during_the_figures_is_finished_by_resume(tmp_path, monke
         raise KeyboardInterrupt  # as a Ctrl-C (or kill) while the figures are drawn
 
     with monkeypatch.context() as m:
-        m.setattr(plotting, "sweep_figures", killed)
+        m.setattr(plotting, "table_figures", killed)
         with pytest.raises(KeyboardInterrupt):
             run()
     assert (out / sweep.RESULTS_FILE).is_file() and len(calls) == 3
