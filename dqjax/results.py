@@ -684,7 +684,8 @@ def evaluate(
     else:
         desc = _descriptors(model, trials, q0.dtype, trial_block)
     seed_value = -1 if seed is None else int(seed)
-    pool = _worker_pool(workers, model, q0.dtype)
+    # compile_only compiles in this process: no worker processes to start and stop
+    pool = None if compile_only else _worker_pool(workers, model, q0.dtype)
     # One compiled program per plant structure: every controller, gain setting and plant
     # parameter of it is per-row data of the same batches.
     laws = tuple(dict.fromkeys(c for c, _ in pairs))

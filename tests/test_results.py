@@ -211,6 +211,17 @@ def test_evaluate_matches_rollout_and_is_reproducible(chain, small_trials, evalu
     pd.testing.assert_frame_equal(again.table, evaluated.table)
 
 
+def test_compile_only_starts_no_worker_processes(chain, small_trials, monkeypatch):
+    """``evaluate(compile_only=True)`` compiles in this process: with ``workers`` it starts no
+    worker processes (which would only be stopped again), and returns ``None``."""
+
+    def no_workers(*args, **kwargs):
+        raise AssertionError("worker processes started for a compile-only evaluation")
+
+    monkeypatch.setattr(results, "_worker_pool", no_workers)
+    assert _evaluate_small(chain, small_trials, workers=2, compile_only=True) is None
+
+
 def test_evaluate_in_worker_processes_gives_the_same_table(chain, small_trials, evaluated):
     """Chunks run by two pinned worker processes (dqjax.parallel.CoreWorkers) give the table of
     the in-process evaluation, NaN trial included."""
