@@ -10,7 +10,8 @@ control period late (away from singularities ``λ² = 0`` and it is the same exa
 
 Per arm (batch ``--batch`` of Panda geometric Jacobians at random configurations over the whole
 joint range, ``--dtype``): the time of ``constant``, ``variable`` (two factors, the default) and
-``one-factor``; and how well the one-factor ``σ²_min`` matches numpy's SVD where the damping acts
+``one-factor``, and ``variable-1-iteration`` (the library's scheme with one inverse iteration
+instead of two); and how well the one-factor ``σ²_min`` matches numpy's SVD where the damping acts
 (``σ_min < ε``), with ``λ²_prev`` the damping of the configuration itself (the steady state of a
 slow motion) and 0 (a step into a singular region from a regular one). Usage::
 
@@ -22,6 +23,7 @@ Writes ``benchmarks/results/solve_schemes_<platform>.json`` (``--out`` to change
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -67,9 +69,9 @@ def one_factor(J, xi, lam_prev, x_prev):
 def scheme(name: str):
     """``f(J, xi, lambda2_prev) -> (q_dot, lambda2_next)`` of a scheme (component kernels)."""
 
-    def library(J, xi, lam_prev):
+    def library(J, xi, lam_prev, iterations=S.ITERATIONS):
         q, (_, lam) = S.robust_solve_components(
-            S._cols(J), _rows(xi), name, S.DEFAULT_DAMPING, EPSILON, LAMBDA2_MAX
+            S._cols(J), _rows(xi), name, S.DEFAULT_DAMPING, EPSILON, LAMBDA2_MAX, iterations
         )
         return jnp.stack(q, -1), jnp.broadcast_to(lam, xi.shape[:-1])
 
@@ -77,6 +79,9 @@ def scheme(name: str):
         q, lam, _ = one_factor(J, xi, lam_prev, S._start_vector())
         return q, lam
 
+    if name == "variable-1-iteration":  # the library's variable damping, one inverse iteration
+        name = "variable"
+        return functools.partial(library, iterations=1)
     return cold_one_factor if name == "one-factor" else library
 
 
@@ -97,7 +102,7 @@ def main(argv=None) -> dict:
     sigma = np.linalg.svd(J64, compute_uv=False)[:, -1]
     lam_true = np.where(sigma < EPSILON, LAMBDA2_MAX * (1 - (sigma / EPSILON) ** 2), 0.0)
     rows = []
-    for name in ("constant", "variable", "one-factor") * 2:  # two rounds, interleaved
+    for name in ("constant", "variable", "one-factor", "variable-1-iteration") * 2:  # 2 rounds
         f = jax.jit(scheme(name))
         t = time_fn(f, J, xi, jnp.asarray(lam_true, dtype), repeats=args.repeats)
         rows.append({"scheme": name, "ns_per_arm": 1e9 * t["min_s"] / args.batch, **t})
@@ -110,6 +115,7 @@ def main(argv=None) -> dict:
         "lambda2_prev = own": cold(J, xi, own)[1],
         "lambda2_prev = 0": cold(J, xi, zero)[1],
         "variable (two factors)": two(J, xi, own)[1],
+        "variable, one inverse iteration": jax.jit(scheme("variable-1-iteration"))(J, xi, own)[1],
     }
     # warm start: the iteration vector carried over steps at the same J (a slow motion)
     warm = jax.jit(one_factor)

@@ -59,38 +59,49 @@ def test_rollout_split_over_two_cpu_devices_matches_one_device():
 
 _SAMPLER = textwrap.dedent(
     """
-    import json, sys
-    from dqjax.parallel import use_cpu_cores
-    assert use_cpu_cores(int(sys.argv[1])) == int(sys.argv[1])
+    import json
+    from dqjax import parallel
+    assert parallel.use_cpu_cores(2) == 2
     import jax
     import numpy as np
     from dqjax import trials
     from dqjax.kinematics import panda
-    # 150 goals: 225 candidates, an IK block of 256 rows (split 128 + 128 on two devices), and
-    # restarts for the goals the start misses
-    t = trials.screw_goals(panda(), jax.random.PRNGKey(5), 150, axis_distance=(0.2, 0.6))
-    print(json.dumps({"devices": len(jax.devices()),
-                      **{k: np.asarray(v).tolist() for k, v in
-                         dict(q0=t.q0, goal=t.goal, valid=t.valid, q_goal=t.q_goal,
-                              pos=t.info["ik_pos_err"]).items()}}))
+
+    def draw():
+        # 150 goals: 225 candidates, an IK block of 256 rows (split 128 + 128 over the two
+        # devices), and restarts for the goals the start misses
+        t = trials.screw_goals(panda(), jax.random.PRNGKey(5), 150, axis_distance=(0.2, 0.6))
+        return {k: np.asarray(v).tolist() for k, v in dict(
+            q0=t.q0, goal=t.goal, valid=t.valid, q_goal=t.q_goal, pos=t.info["ik_pos_err"]
+        ).items()}
+
+    real, calls = parallel.split_over_devices, []
+
+    def counted(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append(out is not None)
+        return out
+
+    parallel.split_over_devices = counted
+    split = draw()
+    assert calls and all(calls), calls  # every IK block ran split over the two devices
+    parallel.split_over_devices = lambda *args, **kwargs: None  # as on one device
+    alone = draw()
+    print(json.dumps({"devices": len(jax.devices()), "valid": sum(split["valid"]),
+                      "equal": split == alone}))
     """
 )
 
 
 def test_the_samplers_ik_split_over_two_cpu_devices_draws_the_same_trials():
     """The reachability IK runs its rows split over the local devices (both cores): the trials
-    are the same, bit for bit, as on one device (the sweep's trials must not depend on the
-    device count)."""
-    out = []
-    for devices in (1, 2):
-        res = subprocess.run(
-            [sys.executable, "-c", _SAMPLER, str(devices)], capture_output=True, text=True,
-            check=True,
-        )  # fmt: skip
-        out.append(json.loads(res.stdout.strip().splitlines()[-1]))
-    one, two = out
-    assert one.pop("devices") == 1 and two.pop("devices") == 2
-    assert 0 < sum(one["valid"]) and one == two
+    are the same, bit for bit, as with the IK on one device (the sweep's trials must not depend
+    on the device count). One process of two CPU devices, the split then turned off."""
+    res = subprocess.run(
+        [sys.executable, "-c", _SAMPLER], capture_output=True, text=True, check=True
+    )
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2 and out["valid"] > 0 and out["equal"], out
 
 
 def test_split_over_devices_with_one_device_declines():

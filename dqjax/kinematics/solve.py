@@ -359,7 +359,9 @@ def variable_damping(sigma2, epsilon, lambda2_max):
     return jnp.where(ratio < 1.0, lambda2_max * (1.0 - ratio), 0.0)
 
 
-def robust_solve_components(cols, xi, scheme: str, z, epsilon=None, lambda2_max=None):
+def robust_solve_components(
+    cols, xi, scheme: str, z, epsilon=None, lambda2_max=None, iterations: int = ITERATIONS
+):
     """``q̇ = Jᵀ (J Jᵀ + λ² I₆)⁻¹ ξ`` with the damping of ``scheme`` (component form).
 
     ``scheme="constant"``: ``λ² = z`` (:func:`solve_components`). ``scheme="variable"``:
@@ -368,6 +370,9 @@ def robust_solve_components(cols, xi, scheme: str, z, epsilon=None, lambda2_max=
     (:func:`_sigma2_estimate`, minus ``z₀``), ``λ²`` follows :func:`variable_damping`, and
     ``A₀ + (z₀ + λ²) I`` is factored for the solve. Away from singularities ``λ² = 0``: the result
     is the exact pseudo-inverse ``J⁺ ξ`` up to the floor (relative ``z₀/σ²_min``, float rounding).
+
+    ``iterations``: the inverse-iteration steps of the estimate (the library's: :data:`ITERATIONS`;
+    other values for ``benchmarks/bench_solve_schemes.py``).
 
     Returns ``(q̇, (σ²_min estimate, λ²))`` (the constant scheme returns ``(None, z)``).
     """
@@ -380,7 +385,7 @@ def robust_solve_components(cols, xi, scheme: str, z, epsilon=None, lambda2_max=
     A0 = _gram(cols)
     A0 = materialize({k: sarray(v, like) for k, v in A0.items()})
     z0 = _floor(A0, like.dtype)
-    sigma2 = jnp.maximum(_sigma2_of_gram(A0, ITERATIONS), 0.0)
+    sigma2 = jnp.maximum(_sigma2_of_gram(A0, int(iterations)), 0.0)
     lam2 = variable_damping(sigma2, epsilon, lambda2_max)
     w = _spd_solve_components(_shift(A0, materialize(z0 + lam2)), xi)
     return _apply_transpose(cols, w, like), (sigma2, lam2)
