@@ -990,7 +990,9 @@ def summarize(
     stat = valid & ~diverged
     converged = stat & flag("converged", False) if "converged" in table else np.zeros(n_rows, bool)
     t_conv = table["t_converge"].to_numpy(float) if "t_converge" in table else None
-    horizon = _horizon(table) if t_conv is not None and {"steps", "dt"} <= set(table) else None
+    steps_dt = None  # the horizon steps · dt per row, where the table has it
+    if {"steps", "dt"} <= set(table):
+        steps_dt = table["steps"].to_numpy(float) * table["dt"].to_numpy(float)
     fail_codes = fail_names = None
     if "failure" in table:
         fail_codes, fail_names = pd.factorize(table["failure"], use_na_sentinel=True)
@@ -1012,8 +1014,10 @@ def summarize(
             success_hi=float(hi),
         )
         if t_conv is not None:
-            horizon_g = _horizon(table.iloc[idx]) if horizon is None else horizon[idx]
-            converged_t = np.where(conv_g, t_conv[idx], horizon_g)
+            t_g = t_conv[idx]
+            converged_t = np.where(
+                conv_g, t_g, _horizon(None if steps_dt is None else steps_dt[idx], t_g)
+            )
             km = km_median(converged_t, conv_g, confidence)
             row.update(t_converge_km_median=km[0], t_converge_km_lo=km[1], t_converge_km_hi=km[2])
         if fail_codes is not None and fail_names is not None:
@@ -1083,12 +1087,13 @@ def _is_constant(column: pd.Series) -> bool:
     return bool((column == first).fillna(False).all())
 
 
-def _horizon(g: pd.DataFrame) -> np.ndarray:
-    """Per row: the horizon ``steps · dt`` (s), or the largest ``t_converge`` of the group when
-    the table has no ``steps``/``dt`` columns."""
-    if "steps" in g and "dt" in g:
-        return g["steps"].to_numpy(float) * g["dt"].to_numpy(float)
-    return np.full(len(g), float(g["t_converge"].max()) if len(g) else 0.0)
+def _horizon(steps_dt: np.ndarray | None, t_converge: np.ndarray) -> np.ndarray:
+    """Per row of a group: the horizon ``steps · dt`` (s), or, for a table without those
+    columns, the group's largest ``t_converge`` (NaN where it has none)."""
+    if steps_dt is not None:
+        return steps_dt
+    seen = t_converge[~np.isnan(t_converge)]
+    return np.full(len(t_converge), float(seen.max()) if seen.size else math.nan)
 
 
 def format_summary(summary: pd.DataFrame) -> str:
