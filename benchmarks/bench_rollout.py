@@ -133,6 +133,7 @@ def bench(
             num_warps=kernel.num_warps,
             interpret=kernel.interpret,
             reload_inputs=kernel.reload_inputs,
+            contract=kernel.contract,
         )
     return row, {k: np.asarray(v) for k, v in out.metrics.items()}
 
@@ -156,8 +157,36 @@ def compare_metrics(ref: dict, other: dict) -> dict:
             out[k] = {
                 "max_abs": float(np.max(diff)),
                 "max_rel_to_scale": float(np.max(diff)) / scale,
+                # how many trials: one chaotic trial sets the max, a wrong formula moves them all
+                "p99_rel_to_scale": float(np.quantile(diff, 0.99)) / scale,
+                "trials_over_1e-4_of_scale": int(np.sum(diff > 1e-4 * scale)),
             }
     return out
+
+
+def reference_float64(chain, controller, batch, steps, repeats, loop):
+    """The XLA path's metrics in float64 for :func:`bench`'s trials (drawn in float32, then
+    widened) and its last gains: the reference against which the float32 paths' rounding is
+    measured (``--reference float64``)."""
+    R = importlib.import_module("dqjax.loop")
+
+    q0, goal = _trials(chain, batch, jnp.float32)
+    gains = {"k_r": 1.0 + 0.1 * repeats, "k_t": 1.0}
+    laws, index = _laws(controller, batch)
+    with jax.enable_x64(True):
+        out = R.rollout(
+            chain,
+            laws,
+            gains,
+            jnp.asarray(q0, jnp.float64),
+            jnp.asarray(goal, jnp.float64),
+            steps=steps,
+            backend="dq",
+            controller_index=index,
+            normalize_goal=True,
+            **_loop_kwargs(loop),
+        )  # fmt: skip  (normalize_goal: float32-unit goals re-normalised, by ≈ 1e-8)
+        return {k: np.asarray(v) for k, v in out.metrics.items()}
 
 
 # Worker side of the process rows (dqjax.parallel.CoreWorkers): the shard stays in the worker.
@@ -290,6 +319,15 @@ def main(argv=None):
         help="pallas: 1 reads the read-only inputs in every step (fewer registers); 0 holds them",
     )
     p.add_argument(
+        "--contract",
+        nargs="+",
+        type=int,
+        default=[-1],
+        choices=[-1, 0, 1],
+        help="pallas: multiply-adds contracted into fma: -1 the default (GPU yes, interpret no), "
+        "1 always (interpret: a float64 reference fma), 0 never",
+    )
+    p.add_argument(
         "--loops",
         nargs="+",
         default=["default"],
@@ -304,6 +342,13 @@ def main(argv=None):
         default=None,
         help="pinned worker processes for the second set of CPU 'dq' rows (default: one per "
         "core; 0: none)",
+    )
+    p.add_argument(
+        "--reference",
+        choices=["none", "float64"],
+        default="none",
+        help="float64: also run the XLA path in float64 on the same trials and report each "
+        "float32 path's distance to it (the kernel against the XLA path's own rounding)",
     )
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
     p.add_argument(
@@ -333,19 +378,19 @@ def main(argv=None):
         if jax.default_backend() == "cpu" and not args.interpret:
             print("pallas skipped: the kernel needs a GPU (or --interpret, slow)", flush=True)
             continue
-        for K, blk, nw, reload in itertools.product(
-            args.steps_per_kernel, args.block, args.num_warps, args.reload_inputs
+        for K, blk, nw, reload, fma in itertools.product(
+            args.steps_per_kernel, args.block, args.num_warps, args.reload_inputs, args.contract
         ):
             kernels.append(
                 Pallas(steps=K, block=blk, num_warps=nw, interpret=args.interpret,
-                       reload_inputs=bool(reload))
+                       reload_inputs=bool(reload), contract=None if fma < 0 else bool(fma))
             )  # fmt: skip
-    rows, checks = [], []
+    rows, checks, checks64 = [], [], []
     for backend in args.backends:
         batch = args.batch if backend == "dq" else args.mjx_batch
         steps = args.steps if backend == "dq" else args.mjx_steps
         for loop, controller in itertools.product(args.loops, args.controllers):
-            reference = None
+            reference = ref64 = None
             for unroll in args.unroll if backend == "dq" else [1]:
                 for kernel in kernels if backend == "dq" else ["xla"]:
                     if not isinstance(kernel, str) and unroll != args.unroll[0]:
@@ -355,6 +400,15 @@ def main(argv=None):
                         loop, kernel,
                     )  # fmt: skip
                     rows.append(r)
+                    if args.reference == "float64" and backend == "dq":
+                        if ref64 is None:
+                            ref64 = reference_float64(
+                                chain, controller, batch, steps, args.repeats, loop
+                            )
+                        checks64.append({
+                            "controller": controller, "loop": loop, "batch": batch,
+                            "steps": steps, "kernel": r, "metrics": compare_metrics(ref64, metrics),
+                        })  # fmt: skip
                     if kernel == "xla" and reference is None:
                         reference = metrics
                     elif kernel != "xla" and reference is not None:
@@ -367,7 +421,7 @@ def main(argv=None):
                     if not isinstance(kernel, str):
                         extra = (
                             f" K={kernel.steps} block={kernel.block} warps={kernel.num_warps}"
-                            f" reload={int(kernel.reload_inputs)}"
+                            f" reload={int(kernel.reload_inputs)} fma={kernel.contract}"
                         )
                     print(
                         f"{backend:4s} {loop:7s} {controller:13s} B={batch:8d} steps={steps:5d} "
@@ -383,10 +437,28 @@ def main(argv=None):
         counts = {
             k: m["differing_trials"] for k, m in c["metrics"].items() if m.get("differing_trials")
         }
+        over = {
+            k: m["trials_over_1e-4_of_scale"] for k, m in c["metrics"].items() if "max_abs" in m
+        }
+        over_key = max(over, key=over.get) if over else None
         print(
             f"pallas vs xla, {c['controller']} K={c['kernel'].get('steps_per_kernel')}: largest "
-            f"float difference {worst[0]:.2e} of the scale ({worst[1]}); differing counts/flags "
-            f"{counts or 'none'}",
+            f"float difference {worst[0]:.2e} of the scale ({worst[1]}); trials over 1e-4 of "
+            f"the scale: {max(over.values(), default=0)} of {c['batch']} ({over_key}); "
+            f"differing counts/flags {counts or 'none'}",
+            flush=True,
+        )
+    for c in checks64:
+        over = {k: m.get("trials_over_1e-4_of_scale", 0) for k, m in c["metrics"].items()}
+        counts = {
+            k: m["differing_trials"] for k, m in c["metrics"].items() if "differing_trials" in m
+        }
+        worst = max(over, key=over.get)
+        print(
+            f"{c['kernel']['kernel']} (fma={c['kernel'].get('contract', '-')}) vs the float64 XLA "
+            f"path, {c['controller']}: trials over 1e-4 of a metric's scale: {over[worst]} of "
+            f"{c['batch']} ({worst}); trials with a differing count or flag: "
+            f"{ {k: v for k, v in counts.items() if v} or 'none' }",
             flush=True,
         )
     from dqjax.parallel import CoreWorkers, available_cores
@@ -437,6 +509,7 @@ def main(argv=None):
         "devices": [str(d) for d in jax.devices()],
         "results": rows,
         "kernel_check": checks,
+        "float64_check": checks64,
         "compile": compiles,
     }
     out = Path(args.out or Path(__file__).parent / "results" / f"rollout_{device}.json")

@@ -133,7 +133,13 @@ def test_pallas_kernel_lowers_to_triton():
         lowering.lower_jaxpr_to_triton_module = original
     assert text.count("__gpu$xla.gpu.triton") == 1
     assert len(modules) == 1 and modules[0].verify()
-    assert "tensor<7x" not in modules[0].get_asm(large_elements_limit=1)  # joints as rows
+    asm = modules[0].get_asm(large_elements_limit=1)
+    assert "tensor<7x" not in asm  # joints as rows
+    # the step's multiply-adds contracted into PTX fma (Pallas(contract=True), the default):
+    # most multiplications go into one (the step has ≈ 1,350 multiplications per trial)
+    fmas, muls = asm.count("fma.rn.f32"), asm.count("arith.mulf")
+    print("fma", fmas, "mulf", muls)
+    assert fmas > 600 and muls < fmas, (fmas, muls)
 
 
 def test_pallas_gradient_runs_the_xla_path():
@@ -210,3 +216,50 @@ def test_eval_rows_is_the_function_on_rows():
     np.testing.assert_allclose(jnp.stack(out[0].rows), expected[0], rtol=1e-6)
     np.testing.assert_array_equal(out[1], expected[1])
     np.testing.assert_allclose(out[2], expected[2], rtol=1e-6)
+
+
+def test_eval_rows_contracts_multiply_adds():
+    """With ``fma``, each addition or subtraction of a product becomes one ``fma(a, b, c)`` (on
+    rows too, scalars and literals broadcast), and a sum over the joint axis of a product a chain
+    of them; a product is formed only for its other uses (returned, or used by another
+    operation)."""
+    n = 3
+
+    def f(q, x, s):
+        v = jnp.asarray([0.5, 1.0, 2.0], q.dtype).reshape(-1, 1)
+        a = q * v + x  # rows: p + c (v a constant: a literal per row)
+        b = x - q * q  # c - p
+        c = q * s - 2.0  # p - c, a traced scalar factor
+        d = x * x + s * x  # p + p: one contracted, the other formed
+        twice = x * s
+        e = twice + 1.0 + twice  # two contracting uses: two fmas, no product
+        kept = x * 3.0  # returned: formed
+        g = jnp.exp(x * 0.5) + kept  # used by exp: formed; kept is also added: contracted
+        h = 1.0 + -(x * s)  # a negated product: fma(-x, s, 1)
+        k = jax.jit(lambda u, w: u * w)(x, s) + x  # a product returned by a nested jaxpr
+        sums = jnp.sum(q * x, axis=0)  # a joint-axis sum: one product, two fmas
+        return a, b, c, d, e, kept, g, h, k, sums
+
+    calls = []
+
+    def fma(a, b, c):
+        calls.append(np.shape(a))
+        assert np.shape(a) == np.shape(b) == np.shape(c)
+        return a * b + c
+
+    q = jax.random.normal(jax.random.PRNGKey(0), (n, 16), jnp.float32)
+    x = jnp.linspace(-1, 1, 16, dtype=jnp.float32)
+    s = jnp.float32(0.75)
+    closed = jax.make_jaxpr(f)(q, x, s)
+    assert len(R.contractible(closed.jaxpr, n)) == 9  # a b c, d's two, twice, kept, h, q * x
+    assert len(R.contractible(closed.jaxpr)) == 8  # without n: no joint-axis sums
+
+    @jax.jit
+    def on_rows(q, x, s):
+        out = R.eval_rows(closed.jaxpr, closed.consts, [R.Rows(list(q)), x, s], n, fma)
+        return [jnp.stack(o.rows) if isinstance(o, R.Rows) else o for o in out]
+
+    got = on_rows(q, x, s)
+    assert calls == [(16,)] * (3 * n + 1 + 2 + 1 + 1 + 1 + (n - 1))
+    for g, e in zip(got, f(q, x, s), strict=True):
+        np.testing.assert_allclose(g, e, rtol=1e-6, atol=1e-6)

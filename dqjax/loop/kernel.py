@@ -59,6 +59,13 @@ class Pallas(NamedTuple):
             gains) from memory in every step instead of holding them in registers across the
             steps (≈ 30 fewer live values per trial, ≈ 30 cached loads per step: a remedy for
             register spills).
+        contract: contract each addition, subtraction and joint-axis sum of a product into
+            fused multiply-adds (:func:`dqjax.loop.rows.eval_rows`), as XLA:GPU's fusions do;
+            XLA's Triton pipeline compiles the kernel's multiplications and additions
+            separately (``mul.rn``/``add.rn``, which ptxas does not contract). ``None`` (the
+            default): on the GPU (one PTX ``fma.rn`` each), not in the interpret mode (whose
+            numbers are then the XLA:CPU path's, bit for bit); ``True`` contracts in the
+            interpret mode too, with a float64 reference fma (tests); ``False`` never.
     """
 
     steps: int = 50
@@ -67,6 +74,7 @@ class Pallas(NamedTuple):
     num_stages: int | None = None
     interpret: bool = False
     reload_inputs: bool = False
+    contract: bool | None = None
 
 
 def as_kernel(kernel, steps_per_kernel=None) -> Pallas | None:
@@ -153,6 +161,45 @@ def _join(flat, layout: _Layout):
 def _pad(x, Bp: int):
     B = x.shape[0]
     return x if B == Bp else jnp.concatenate([x, jnp.broadcast_to(x[-1:], (Bp - B,))])
+
+
+# PTX's fused multiply-add by dtype: (instruction, register constraint of LLVM's inline assembly)
+_PTX_FMA = {
+    np.dtype(np.float32): ("fma.rn.f32 $0, $1, $2, $3;", "f"),
+    np.dtype(np.float64): ("fma.rn.f64 $0, $1, $2, $3;", "d"),
+}
+
+
+def _fma_of(opts: Pallas):
+    """The kernel's ``fma`` (:class:`Pallas`'s ``contract``), or ``None``."""
+    if opts.contract is False or (opts.contract is None and opts.interpret):
+        return None
+    return _fma_reference if opts.interpret else _fma_ptx
+
+
+def _fma_reference(a, b, c):
+    """``a·b + c`` with one rounding to float32 (the float32 product is exact in float64; the
+    sum's double rounding differs from one rounding in about one case in 2²⁹); float64
+    operands as a product and a sum. For the interpret mode's tests of the contraction."""
+    if np.dtype(c.dtype) != np.dtype(np.float32):
+        return a * b + c
+    f64 = np.float64
+    return (a.astype(f64) * b.astype(f64) + c.astype(f64)).astype(c.dtype)
+
+
+def _fma_ptx(a, b, c):
+    """``a·b + c`` rounded once, as one PTX ``fma.rn`` (operands of one shape and dtype)."""
+    from jax.experimental.pallas import triton as pltriton  # noqa: PLC0415
+
+    asm, reg = _PTX_FMA[np.dtype(c.dtype)]
+    [out] = pltriton.elementwise_inline_asm(
+        asm,
+        args=[a, b, c],
+        constraints=f"={reg},{reg},{reg},{reg}",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(c.shape, c.dtype)],
+    )
+    return out
 
 
 def _compiler_params(opts: Pallas):
@@ -273,7 +320,7 @@ def kernel_scan(
             flat.extend(p.astype(jnp.int32) if is_bool else p for p in parts)
         return flat
 
-    def kernel(*refs):
+    def dqjax_closed_loop(*refs):  # the name profilers show (Pallas names the kernel after it)
         ins, outs = refs[: n_dyn + n_fixed + n_par + 2], refs[n_dyn + n_fixed + n_par + 2 :]
         dyn_refs = ins[:n_dyn]
         fixed_refs = ins[n_dyn : n_dyn + n_fixed]
@@ -287,6 +334,7 @@ def kernel_scan(
             return fixed, par
 
         held = None if opts.reload_inputs else inputs()  # loaded once, kept across the steps
+        fma = _fma_of(opts)
         jaxpr, consts = traced()
 
         def body(i, c):
@@ -294,7 +342,7 @@ def kernel_scan(
             fixed_vals, par_vals = inputs() if held is None else held
             dyn_vals = as_tree_vals(flat, dyn_layout)
             args = [*dyn_vals, *fixed_vals, *par_vals, k0 + i]
-            res = R.eval_rows(jaxpr, consts, args, n)
+            res = R.eval_rows(jaxpr, consts, args, n, fma)
             new_vals, sample = res[: len(dyn_vals)], res[len(dyn_vals) :]
             new_flat = to_flat(new_vals, dyn_layout)
             if recording:
@@ -320,7 +368,7 @@ def kernel_scan(
     out_shape = [jax.ShapeDtypeStruct((Bp,), x.dtype) for x in dyn_flat]
     out_shape += [jax.ShapeDtypeStruct((Bp,), dtype)] * n_rec
     call = pl.pallas_call(
-        kernel,
+        dqjax_closed_loop,
         out_shape=out_shape,
         grid=(Bp // block,),
         in_specs=in_specs,

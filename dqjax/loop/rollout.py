@@ -418,7 +418,7 @@ def _check_unit_goals(goal) -> None:
     if isinstance(goal, jax.core.Tracer):
         return
     atol = dq.unit_tolerance(goal.dtype)
-    count, first, r2, rs = (np.asarray(x) for x in _unit_violations(goal, atol))
+    count, first, r2, rs = jax.device_get(_unit_violations(goal, atol))  # one transfer
     if count:
         index = tuple(int(i) for i in np.unravel_index(int(first), goal.shape[:-1]))
         raise InputError(
@@ -746,7 +746,7 @@ def rollout(
     batch, n, dtype = prep.batch, prep.n, prep.dtype
     # in table order (a compiled function returns its dict sorted by key)
     names = (*A.metric_names(n, prep.static.cfg.sequence), *prep.static.cfg.plant.metric_names)
-    out = {k: out[k].reshape(batch) for k in names}
+    out = {k: out[k] if out[k].shape == batch else out[k].reshape(batch) for k in names}
     if records is None:
         return Rollout(t=None, q=None, pose=None, error_norm=None, metrics=out)
     q_rec, pose_rec, err_rec = records

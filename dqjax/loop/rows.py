@@ -18,6 +18,16 @@ Two primitives that the Triton lowering lacks are also replaced by exact element
 the tie rule (:func:`round_even`) and ``reduce_and``/``reduce_or`` over other axes (none in the
 step) by ``min``/``max`` on integers.
 
+Multiply-adds, optionally (``fma``): XLA's Triton pipeline compiles a kernel's ``a * b + c`` as
+a separate multiplication and addition (``mul.rn``/``add.rn``, which ptxas does not contract;
+Nsight Compute counted no FFMA in the kernel on an H100, 2026-12-24), where XLA:GPU's own
+fusions contract them. Given an ``fma(a, b, c)`` (the kernel passes one PTX ``fma.rn``),
+:func:`eval_rows` turns every addition or subtraction of a product into one: ``p + c``,
+``c + p``, ``c - p`` (as ``fma(-a, b, c)``), ``p - c`` (as ``fma(a, b, -c)``), and a sum over
+the joint axis of a product into a chain of them (``Σᵢ aᵢbᵢ``: a dot product, in the rows'
+order). The product itself is formed only for its other uses. One rounding instead of two, as
+LLVM's contraction on NVPTX does for XLA:GPU's fusions (products with several uses included).
+
 The joint axis is recognised by its size: a value is joint-shaped when its leading axis has
 ``n`` entries. The caller chooses a row length (the kernel's block) different from ``n``
 (:func:`check_sizes`), so that a ``(B,)`` row is never mistaken for a joint vector.
@@ -36,7 +46,7 @@ from jax.extend import core as jcore
 
 from dqjax.errors import InputError
 
-__all__ = ["Rows", "eval_rows", "check_sizes", "round_even"]
+__all__ = ["Rows", "eval_rows", "contractible", "check_sizes", "round_even"]
 
 
 class Rows:
@@ -137,6 +147,11 @@ def _reduce_bool(prim, x, axes):
     return out != 0
 
 
+def _is_call(eqn) -> bool:
+    """A call-like equation whose jaxpr :func:`eval_rows` inlines."""
+    return eqn.primitive.name in _CALLS and _subjaxpr(eqn) is not None
+
+
 def _subjaxpr(eqn):
     """The jaxpr (and consts) of a call-like equation, or ``None``."""
     p = eqn.params
@@ -178,14 +193,21 @@ def _boundary(values: list) -> list:
     return out
 
 
-def eval_rows(jaxpr: jcore.Jaxpr, consts, args, n: int) -> list:
+def eval_rows(jaxpr: jcore.Jaxpr, consts, args, n: int, fma=None, _nested=False) -> list:
     """Evaluate ``jaxpr`` on ``args`` with joint-shaped values (leading axis ``n``) as
     :class:`Rows`; ``args`` may already hold ``Rows``. Returns the outputs (``Rows`` where
     joint-shaped).
 
     A ``materialize`` boundary (``platform_index`` and ``cond``, present when the jaxpr was
-    traced with the CPU fusion boundaries on: the interpret mode) is placed again on the rows."""
+    traced with the CPU fusion boundaries on: the interpret mode) is placed again on the rows.
+
+    ``fma``: ``None`` (every operation as traced), or ``fma(a, b, c) -> a·b + c`` on arrays of
+    one shape and floating dtype, which then takes each product that an addition, subtraction
+    or joint-axis sum uses (:func:`contractible`); products pass into and out of nested jaxprs
+    unformed (``_nested``: this jaxpr is one), so a product computed in one function and added
+    in its caller contracts too."""
     env: dict[Any, Any] = {}
+    fused = contractible(jaxpr, n, _nested) if fma is not None else frozenset()
 
     def joint(aval) -> bool:
         shape: tuple = getattr(aval, "shape", ())
@@ -197,7 +219,7 @@ def eval_rows(jaxpr: jcore.Jaxpr, consts, args, n: int) -> list:
         return env[v]
 
     def write(v, value):
-        if joint(v.aval) and not isinstance(value, Rows):
+        if joint(v.aval) and not isinstance(value, Rows | _Product):
             if _is_tracer(value):
                 raise NotImplementedError(
                     f"a joint-shaped value {v.aval} was produced outside the row form"
@@ -213,10 +235,151 @@ def eval_rows(jaxpr: jcore.Jaxpr, consts, args, n: int) -> list:
 
     for eqn in jaxpr.eqns:
         ins = [read(v) for v in eqn.invars]
-        outs = _eval_eqn(eqn, ins, n, joint)
+        if eqn.primitive.name == "mul" and eqn.outvars[0] in fused:  # formed only if needed
+            a, b = (_formed(x) for x in ins)
+            env[eqn.outvars[0]] = _Product(a, b, eqn.outvars[0].aval, n, joint)
+            continue
+        if eqn.primitive.name == "neg" and isinstance(ins[0], _Product):  # −(a·b) = (−a)·b
+            p = ins[0]
+            env[eqn.outvars[0]] = _Product(_neg(p.a), p.b, p.aval, n, joint)
+            continue
+        if any(isinstance(x, _Product) for x in ins) and not _is_call(eqn):
+            outs = _contract(eqn, ins, n, joint, fma)
+        else:
+            outs = _eval_eqn(eqn, ins, n, joint, fma)
         for v, o in zip(eqn.outvars, outs, strict=True):
             write(v, o)
-    return [read(v) for v in jaxpr.outvars]
+    outs = [read(v) for v in jaxpr.outvars]
+    return outs if _nested else [_formed(x) for x in outs]
+
+
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _contracts(eqn, n: int | None) -> bool:
+    """Whether ``eqn`` takes a product into an ``fma``: an ``add`` or a ``sub``, or (rows) a
+    ``reduce_sum`` over the joint axis alone (its fold over the rows, as a chain of fmas)."""
+    name = eqn.primitive.name
+    if name in ("add", "sub"):
+        return True
+    shape: tuple = getattr(eqn.invars[0].aval, "shape", ()) if eqn.invars else ()
+    return (
+        name == "reduce_sum"
+        and n is not None
+        and tuple(eqn.params["axes"]) == (0,)
+        and len(shape) >= 1
+        and shape[0] == n
+    )
+
+
+def contractible(jaxpr: jcore.Jaxpr, n: int | None = None, outputs: bool = False) -> frozenset:
+    """The outputs of ``jaxpr``'s ``mul`` equations (float32/float64) that an equation of the
+    same jaxpr adds, subtracts, negates (``−(a·b)`` is kept as ``(−a)·b``: exact) or (with the
+    joint count ``n``) sums over the joint axis, or that a nested jaxpr takes, or (``outputs``)
+    that ``jaxpr`` returns: the products :func:`eval_rows` keeps unformed. Each contracting
+    use becomes an fma (as LLVM's aggressive contraction on NVPTX does); the multiplication
+    itself is formed only for other uses, if any."""
+    contracted = {
+        v
+        for eqn in jaxpr.eqns
+        if _contracts(eqn, n) or _is_call(eqn) or eqn.primitive.name == "neg"
+        for v in eqn.invars
+        if isinstance(v, jcore.Var)
+    }
+    if outputs:
+        contracted.update(v for v in jaxpr.outvars if isinstance(v, jcore.Var))
+    return frozenset(
+        eqn.outvars[0]
+        for eqn in jaxpr.eqns
+        if eqn.primitive.name == "mul"
+        and np.dtype(getattr(eqn.outvars[0].aval, "dtype", "int32")) in _FLOATS
+        and eqn.outvars[0] in contracted
+    )
+
+
+class _Product:
+    """``a * b`` (a ``mul`` of the jaxpr), formed on first use by an equation that does not
+    contract it."""
+
+    __slots__ = ("a", "b", "aval", "n", "joint", "value")
+
+    def __init__(self, a, b, aval, n: int, joint):
+        self.a, self.b, self.aval, self.n, self.joint = a, b, aval, n, joint
+        self.value = None
+
+    def formed(self):
+        if self.value is None:
+            if not self.joint(self.aval):
+                self.value = _bind(lax.mul_p, [self.a, self.b], {})
+            else:
+                ndim = len(self.aval.shape)
+                self.value = Rows(
+                    _bind(lax.mul_p, [_row(self.a, i, ndim), _row(self.b, i, ndim)], {})
+                    for i in range(self.n)
+                )
+        return self.value
+
+
+def _formed(x):
+    return x.formed() if isinstance(x, _Product) else x
+
+
+def _contract(eqn, ins, n: int, joint, fma) -> list:
+    """An equation with a :class:`_Product` operand: ``add``/``sub`` as one ``fma`` (per row),
+    a joint-axis ``reduce_sum`` as a chain of them; any other, on the formed product."""
+    name, out = eqn.primitive.name, eqn.outvars[0].aval
+    dtype = np.dtype(out.dtype)
+    if name == "reduce_sum" and _contracts(eqn, n):
+        p = ins[0]
+        ndim = len(p.aval.shape)
+        acc = _bind(lax.mul_p, [_row(p.a, 0, ndim), _row(p.b, 0, ndim)], {})
+        for i in range(1, n):
+            acc = _fma_full(fma, _row(p.a, i, ndim), _row(p.b, i, ndim), acc, out.shape, dtype)
+        return [acc]
+    if name not in ("add", "sub"):
+        return _eval_eqn(eqn, [_formed(x) for x in ins], n, joint, fma)
+    x, y = ins
+    sub = name == "sub"
+    if isinstance(x, _Product):  # p + y, p - y; the other operand, if also a product, is formed
+        p, c, neg_p = x, _formed(y), False
+        if sub:
+            c = _neg(c)
+    else:  # y + p, y - p
+        p, c, neg_p = y, x, sub
+    a, b = (_neg(p.a) if neg_p else p.a), p.b
+    if not joint(out):
+        return [_fma_full(fma, a, b, c, out.shape, dtype)]
+    shape, ndim = out.shape[1:], len(out.shape)
+    return [
+        Rows(
+            _fma_full(fma, _row(a, i, ndim), _row(b, i, ndim), _row(c, i, ndim), shape, dtype)
+            for i in range(n)
+        )
+    ]
+
+
+def _neg(x):
+    if isinstance(x, Rows):
+        return Rows(_neg(r) for r in x.rows)
+    return -x if _is_tracer(x) else np.negative(x)
+
+
+def _fma_full(fma, a, b, c, shape, dtype):
+    """``fma`` on operands broadcast to ``shape`` (concrete ones as literals); all concrete:
+    the product and the sum, as traced."""
+    if not any(_is_tracer(v) for v in (a, b, c)):
+        return _bind(lax.add_p, [_bind(lax.mul_p, [a, b], {}), c], {})
+
+    def full(v):
+        if _is_tracer(v):
+            v = v.astype(dtype)
+            return v if v.shape == tuple(shape) else jnp.broadcast_to(v, shape)
+        v = np.asarray(v, dtype)
+        if v.shape == tuple(shape):
+            return _literal(v)
+        return lax.broadcast_in_dim(jnp.asarray(v.reshape(()), dtype), tuple(shape), ())
+
+    return fma(full(a), full(b), full(c))
 
 
 def _row(x, i: int, ndim: int):
@@ -230,7 +393,7 @@ def _row(x, i: int, ndim: int):
     return x  # a scalar
 
 
-def _eval_eqn(eqn, ins, n: int, joint) -> list:
+def _eval_eqn(eqn, ins, n: int, joint, fma=None) -> list:
     prim, params = eqn.primitive, eqn.params
     if prim.name == "platform_index":
         return [_Platform()]
@@ -241,13 +404,15 @@ def _eval_eqn(eqn, ins, n: int, joint) -> list:
             for b in params["branches"]
             if not any(e.primitive.name == "while" for e in b.jaxpr.eqns)
         ]
-        outs = eval_rows(plain[0].jaxpr, plain[0].consts, ins[1:], n)
+        outs = eval_rows(plain[0].jaxpr, plain[0].consts, ins[1:], n, fma)
         return _boundary(outs)
     sub = _subjaxpr(eqn) if prim.name in _CALLS else None
     if sub is not None:
         jaxpr, consts = sub
         num_consts = params.get("num_consts", 0) if prim.name == "custom_vjp_call" else 0
-        return eval_rows(jaxpr, consts, ins[num_consts:] if num_consts else ins, n)
+        return eval_rows(
+            jaxpr, consts, ins[num_consts:] if num_consts else ins, n, fma, fma is not None
+        )
     has_rows = any(isinstance(x, Rows) for x in ins)
     multiple = prim.multiple_results
     if not has_rows:
