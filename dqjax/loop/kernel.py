@@ -14,7 +14,9 @@ a multiple of the block (edge rows) and the grid runs one program per block. The
 :func:`~dqjax.loop.step.step` once (with the fusion boundaries off) and evaluates that jaxpr
 with :func:`dqjax.loop.rows.eval_rows`, which keeps every joints-first value as ``n`` rows
 (Triton has no ``(7, block)`` tensors): the kernel's arithmetic is the step's, operation for
-operation. ``lax.fori_loop`` over the ``K`` steps (a trip count read from an input, so the last
+operation, except that on the GPU each addition of a product is one fused multiply-add
+(:class:`Pallas`'s ``contract``; XLA:GPU's fusions contract them too, XLA's Triton pipeline
+would not). ``lax.fori_loop`` over the ``K`` steps (a trip count read from an input, so the last
 call, which runs the remaining steps, is the same compiled kernel).
 
 Recording every ``r`` steps works when ``r`` is a multiple of ``K`` (every recorded iteration is
