@@ -4,7 +4,8 @@
 # compile times (compileprobe), the sampler's programs (sampler, samplernow, samplertrace) and
 # fusion boundaries on the GPU (boundaries, boundaries1m, sweepeverywhere), the paper sweep of
 # an earlier checkout in .base/ (sweepbase), the XLA path's kernels (fusions), the lagged damping
-# beside the default (lagged, laggedfusions, laggedkernel); PARTS picks
+# beside the default (lagged, laggedfusions, laggedkernel); the fused kernel's variants, Nsight
+# Compute profiles and float64 accuracy check are in benchmarks/kernel_probe.sh; PARTS picks
 # (default: one 10-minute call)
 # (each step bounded by its own timeout, its JSON written into $OUT as soon as it ends).
 # Run from the repository root on the device, with .whl/ (and .base/ for the before/after) carried.
