@@ -67,7 +67,8 @@ class Pallas(NamedTuple):
             separately (``mul.rn``/``add.rn``, which ptxas does not contract). ``None`` (the
             default): on the GPU (one PTX ``fma.rn`` each), not in the interpret mode (whose
             numbers are then the XLA:CPU path's, bit for bit); ``True`` contracts in the
-            interpret mode too, with a float64 reference fma (tests); ``False`` never.
+            interpret mode too, with a float64 reference fma (tests; float32 trials with
+            float64 enabled); ``False`` never.
     """
 
     steps: int = 50
@@ -181,10 +182,14 @@ def _fma_of(opts: Pallas):
 
 def _fma_reference(a, b, c):
     """``a·b + c`` with one rounding to float32 (the float32 product is exact in float64; the
-    sum's double rounding differs from one rounding in about one case in 2²⁹); float64
-    operands as a product and a sum. For the interpret mode's tests of the contraction."""
-    if np.dtype(c.dtype) != np.dtype(np.float32):
-        return a * b + c
+    sum's double rounding differs from one rounding in about one case in 2²⁹), for the interpret
+    mode's tests of the contraction: float32 operands with float64 enabled only."""
+    if np.dtype(c.dtype) != np.dtype(np.float32) or not jax.config.read("jax_enable_x64"):
+        raise InputError(
+            "Pallas(contract=True, interpret=True) needs float32 operands and float64 enabled "
+            "(jax.enable_x64) for its reference fma; got "
+            f"{np.dtype(c.dtype)} with jax_enable_x64={jax.config.read('jax_enable_x64')}"
+        )
     f64 = np.float64
     return (a.astype(f64) * b.astype(f64) + c.astype(f64)).astype(c.dtype)
 
