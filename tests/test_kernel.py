@@ -173,6 +173,9 @@ def test_pallas_kernel_errors():
         )  # fmt: skip
     with pytest.raises(InputError, match="PAPER_CONTROLLERS"):
         dqjax.rollout(CHAIN, "dqr_pose", None, q0, goal, steps=10, kernel=Pallas(interpret=True))
+    if not jax.config.read("jax_enable_x64"):  # the interpret mode's reference fma needs it
+        with pytest.raises(InputError, match="float64 enabled"):
+            run(kernel=Pallas(steps=5, interpret=True, contract=True))
     with pytest.raises(InputError, match="power of two"):
         as_kernel(Pallas(block=96))
     with pytest.raises(InputError, match="kernel must be"):
