@@ -79,11 +79,12 @@ def test_pallas_kernel_equals_the_xla_path():
 def test_pallas_kernel_carries_the_lagged_damping():
     """``Solve(damping="lagged")`` carries its estimate (λ², the iteration vector) through the
     kernel's calls like the rest of the carry: the same metrics as the XLA path, bit for bit in
-    interpret mode (one block, one law, 2 calls of 10 steps)."""
+    interpret mode (one block, one law, 2 calls of 10 steps; the ideal plant, whose smaller
+    program compiles faster: the panda plant goes through the kernel in the test above)."""
     from dqjax.kinematics.solve import Solve
 
     q0, goal = _trials(128)
-    kw = dict(steps=19, solve=Solve(damping="lagged"))
+    kw = dict(steps=19, solve=Solve(damping="lagged"), plant="ideal")
     ref = dqjax.rollout(CHAIN, "proportional", GAINS, q0, goal, **kw).metrics
     got = dqjax.rollout(
         CHAIN, "proportional", GAINS, q0, goal, kernel=Pallas(steps=10, interpret=True), **kw
