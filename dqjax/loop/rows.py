@@ -307,15 +307,18 @@ class _Product:
         self.a, self.b, self.aval, self.n, self.joint = a, b, aval, n, joint
         self.value = None
 
+    def factors(self, i: int) -> tuple[Any, Any]:
+        """Row ``i`` of both factors (of a joint-shaped product)."""
+        ndim = len(self.aval.shape)
+        return _row(self.a, i, ndim), _row(self.b, i, ndim)
+
     def formed(self):
         if self.value is None:
             if not self.joint(self.aval):
                 self.value = _bind(lax.mul_p, [self.a, self.b], {})
             else:
-                ndim = len(self.aval.shape)
                 self.value = Rows(
-                    _bind(lax.mul_p, [_row(self.a, i, ndim), _row(self.b, i, ndim)], {})
-                    for i in range(self.n)
+                    _bind(lax.mul_p, list(self.factors(i)), {}) for i in range(self.n)
                 )
         return self.value
 
@@ -331,10 +334,10 @@ def _contract(eqn, ins, n: int, joint, fma) -> list:
     dtype = np.dtype(out.dtype)
     if name == "reduce_sum" and _contracts(eqn, n):
         p = ins[0]
-        ndim = len(p.aval.shape)
-        acc = _bind(lax.mul_p, [_row(p.a, 0, ndim), _row(p.b, 0, ndim)], {})
+        acc = _bind(lax.mul_p, list(p.factors(0)), {})
         for i in range(1, n):
-            acc = _fma_full(fma, _row(p.a, i, ndim), _row(p.b, i, ndim), acc, out.shape, dtype)
+            a, b = p.factors(i)
+            acc = _fma_full(fma, a, b, acc, out.shape, dtype)
         return [acc]
     if name not in ("add", "sub"):
         return _eval_eqn(eqn, [_formed(x) for x in ins], n, joint, fma)
